@@ -12,10 +12,14 @@ Layout of a cache directory::
 A shard's ``tensors`` are the schema's keys (:mod:`nuplan_pidimt.schema`) stacked along a leading sample axis
 ``[n, ...]``, plus ``tokens`` / ``iterations`` lists naming each sample's scenario token and iteration. Shards are
 read lazily with ``torch.load(mmap=True, weights_only=True)``, so a nuPlan-sized cache never has to fit in RAM.
+
+Several caches (e.g. an old 100-log cache and a new 300-log one) are trained on as their union through
+:class:`ConcatShardDataset`; :func:`combined_norm_stats` gives the normalisation statistics of that union.
 """
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import json
 import os
 from collections import OrderedDict
@@ -221,3 +225,85 @@ class ShardDataset(Dataset):
         if not self.preloaded:
             state["_open"] = OrderedDict()
         return state
+
+
+def _feature_diff(a: FeatureConfig, b: FeatureConfig) -> Dict[str, Any]:
+    """Fields where two feature configs differ: ``{name: (a's value, b's value)}``."""
+    da, db = dataclasses.asdict(a), dataclasses.asdict(b)
+    return {k: (da[k], db.get(k)) for k in da if da[k] != db.get(k)}
+
+
+class ConcatShardDataset(Dataset):
+    """The union of several caches, item ``i`` -> one sample dict; items in cache order (all of cache 0, then 1...).
+
+    Every cache must have been built with the same feature config (a ValueError names both caches and the
+    differing fields). Each cache is one :class:`ShardDataset` (own LRU of memory-mapped shards); ``len`` is the
+    sum of theirs, so a sampler over it (``seed + epoch`` permutation of ``range(len)``) gives the same data order
+    whenever the cache list (order and content) is the same.
+    """
+
+    def __init__(self, cache_dirs: Sequence[PathLike], preload: bool = False, max_open_shards: int = 16,
+                 expect_features: Optional[FeatureConfig] = None) -> None:
+        if isinstance(cache_dirs, (str, os.PathLike)):
+            cache_dirs = [cache_dirs]
+        if len(cache_dirs) == 0:
+            raise ValueError("ConcatShardDataset needs at least one cache directory")
+        self.datasets: List[ShardDataset] = [ShardDataset(d, preload=preload, max_open_shards=max_open_shards,
+                                                          expect_features=expect_features) for d in cache_dirs]
+        first = self.datasets[0]
+        for ds in self.datasets[1:]:
+            if ds.feature_cfg != first.feature_cfg:
+                diff = _feature_diff(first.feature_cfg, ds.feature_cfg)
+                raise ValueError(f"caches {first.cache_dir} and {ds.cache_dir} were built with different feature "
+                                 f"configs (differing fields, first vs second: {diff}; full configs: "
+                                 f"{first.feature_cfg} vs {ds.feature_cfg}); several training caches must share one "
+                                 f"feature config")
+        self.feature_cfg = first.feature_cfg
+        self.cache_dirs = [ds.cache_dir for ds in self.datasets]
+        self.manifests = [ds.manifest for ds in self.datasets]
+        self.offsets = [0]
+        for ds in self.datasets:
+            self.offsets.append(self.offsets[-1] + len(ds))
+
+    def __len__(self) -> int:
+        return self.offsets[-1]
+
+    def locate(self, index: int) -> "tuple[int, int]":
+        """``index`` -> (cache number, index within that cache)."""
+        if index < 0:
+            index += len(self)
+        if not 0 <= index < len(self):
+            raise IndexError(f"sample index {index} out of range for {len(self.datasets)} caches of {len(self)} "
+                             f"samples in all")
+        c = bisect.bisect_right(self.offsets, index) - 1  # skips empty caches (equal offsets)
+        return c, index - self.offsets[c]
+
+    def __getitem__(self, index: int) -> Dict[str, Tensor]:
+        c, j = self.locate(int(index))
+        return self.datasets[c][j]
+
+    def iter_shards(self) -> Iterator[Dict[str, Tensor]]:
+        """Every shard of every cache, in cache order (for statistics)."""
+        for ds in self.datasets:
+            yield from ds.iter_shards()
+
+
+def combined_norm_stats(datasets: Sequence[ShardDataset], max_shards: Optional[int] = None) -> Dict[str, List[float]]:
+    """Normalisation statistics of the union of several caches, from their shards.
+
+    The manifests' ``norm_stats`` hold only means and floored stds (no per-channel valid-row counts), so they
+    cannot be pooled exactly; instead :func:`~nuplan_pidimt.model.normalizer.compute_norm_stats` runs over the
+    shards of all caches together, i.e. sums and squared sums are pooled over every valid row (count-weighted
+    means, pooled variances). With ``max_shards`` set and more shards than that, ``max_shards`` shards evenly
+    spaced over the caches' concatenated shard list are used (each cache contributes in proportion to its shard
+    count; the way ``pidimt cache`` subsamples one cache).
+    """
+    from nuplan_pidimt.model.normalizer import compute_norm_stats
+
+    refs = [(ds, i) for ds in datasets for i in range(len(ds.files))]
+    if not refs:
+        raise ValueError(f"no non-empty shards in caches {[str(ds.cache_dir) for ds in datasets]}")
+    if max_shards is not None and len(refs) > max_shards:
+        step = len(refs) / float(max_shards)
+        refs = [refs[int(i * step)] for i in range(max_shards)]
+    return compute_norm_stats(ds._shard(i) for ds, i in refs)

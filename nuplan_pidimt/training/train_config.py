@@ -3,8 +3,9 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import os
 from dataclasses import dataclass, field
-from typing import Any, Dict, Mapping, Optional, Tuple
+from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
 
 from nuplan_pidimt.config import ModelConfig, get_preset
 from nuplan_pidimt.training.augment import AugmentConfig
@@ -13,13 +14,55 @@ from nuplan_pidimt.training.schedules import ScheduleConfig
 
 @dataclass(frozen=True)
 class DataConfig:
-    train_cache: str = ""  # `pidimt cache` output directory of the training split
+    """Where the training / validation samples come from and how they are batched.
+
+    ``train_cache`` is one ``pidimt cache`` output directory or a list of them (hydra:
+    ``data.train_cache=[/cache/a,/cache/b]``): several caches are trained on as their union, in list order, without
+    re-caching (:class:`~nuplan_pidimt.training.shards.ConcatShardDataset`); they must share one feature config.
+    A list is stored as a list of str (an OmegaConf ``ListConfig`` or a tuple is converted).
+    """
+
+    train_cache: Union[str, List[str]] = ""  # `pidimt cache` output dir(s) of the training split
     val_cache: Optional[str] = None  # ... of the validation split (None -> no validation)
     batch_size: int = 32  # per process (global batch = batch_size * WORLD_SIZE)
     num_workers: int = 0  # DataLoader worker processes
     preload: bool = False  # read every shard into RAM once (fast for small caches) instead of memory-mapping
+    # several train caches: normalisation statistics from at most this many shards, evenly spaced over the caches'
+    # concatenated shard list (None -> every shard: exact statistics of the union; one cache: its manifest's)
+    norm_stats_max_shards: Optional[int] = 64
 
     def __post_init__(self) -> None:
+        tc = self.train_cache
+        if not isinstance(tc, str):
+            if isinstance(tc, (bytes, Mapping)) or not hasattr(tc, "__iter__"):
+                raise ValueError(f"data.train_cache must be a directory (str) or a list of directories, got "
+                                 f"{type(tc).__name__} {tc!r}")
+            entries = list(tc)  # list, tuple, OmegaConf ListConfig
+            if not entries:
+                raise ValueError("data.train_cache is an empty list; give at least one cache directory")
+            bad = [(i, e) for i, e in enumerate(entries) if not isinstance(e, str) or not e]
+            if bad:
+                raise ValueError(f"data.train_cache entries must be non-empty directory strings; bad entries "
+                                 f"(index, value): {[(i, repr(e)) for i, e in bad]}")
+            seen: Dict[str, int] = {}
+            for i, e in enumerate(entries):
+                key = os.path.normpath(os.path.abspath(os.path.expanduser(e)))
+                if key in seen:
+                    raise ValueError(f"data.train_cache lists the cache {e!r} twice (entries {seen[key]} and {i}); "
+                                     f"each cache may appear once")
+                seen[key] = i
+            object.__setattr__(self, "train_cache", [str(e) for e in entries])
+        if self.batch_size < 1:
+            raise ValueError(f"data.batch_size must be >= 1, got {self.batch_size}")
+        if self.num_workers < 0:
+            raise ValueError(f"data.num_workers must be >= 0, got {self.num_workers}")
+        if self.norm_stats_max_shards is not None and self.norm_stats_max_shards < 1:
+            raise ValueError(f"data.norm_stats_max_shards must be >= 1 or None, got {self.norm_stats_max_shards}")
+
+    @property
+    def train_caches(self) -> List[str]:
+        """``train_cache`` as a list of directories (one entry for a single cache)."""
+        return [self.train_cache] if isinstance(self.train_cache, str) else list(self.train_cache)
         if self.batch_size < 1:
             raise ValueError(f"data.batch_size must be >= 1, got {self.batch_size}")
         if self.num_workers < 0:

@@ -19,6 +19,11 @@ Data parallelism: processes are initialised from the ``torchrun`` environment (`
 ``LOCAL_RANK``); each reads its part of every epoch through a :class:`ResumableDistributedSampler`; gradients are
 all-reduced explicitly after ``backward`` (equivalent to DDP's averaging, and independent of how the loss calls
 the model: ``diffusion_loss`` calls ``encode`` / ``denoise`` rather than ``forward``). Rank 0 logs and saves.
+
+Several training caches (``data.train_cache=[a,b]``) are read as their union
+(:class:`~nuplan_pidimt.training.shards.ConcatShardDataset`) with statistics pooled over their shards; ``resume``
+requires the same cache list (else :class:`~nuplan_pidimt.checkpoint.CheckpointError`). ``init_from``
+(fine-tuning) keeps the checkpoint's normalisation statistics.
 """
 from __future__ import annotations
 
@@ -45,7 +50,7 @@ from nuplan_pidimt.training.augment import EgoPerturbation
 from nuplan_pidimt.training.ema import EMA
 from nuplan_pidimt.training.provenance import git_commit, peak_rss_mb, utc_now
 from nuplan_pidimt.training.schedules import depth_scaled_lr, depth_scaled_warmup, lr_factor, progress
-from nuplan_pidimt.training.shards import ShardDataset
+from nuplan_pidimt.training.shards import ConcatShardDataset, ShardDataset, combined_norm_stats
 from nuplan_pidimt.training.train_config import TrainConfig
 
 logger = logging.getLogger(__name__)
@@ -251,7 +256,15 @@ class Trainer:
 
         # 2. data
         model_cfg = cfg.model_config()
-        self.train_set = ShardDataset(cfg.data.train_cache, preload=cfg.data.preload)
+        caches = cfg.data.train_caches
+        # one cache: a ShardDataset (as before); several: their union in list order (same feature config)
+        self.train_set: Any = (ShardDataset(caches[0], preload=cfg.data.preload) if len(caches) == 1
+                               else ConcatShardDataset(caches, preload=cfg.data.preload))
+        self.train_sets: List[ShardDataset] = (list(self.train_set.datasets) if len(caches) > 1
+                                               else [self.train_set])
+        if len(caches) > 1 and self.is_main:
+            logger.info("training on the union of %d caches (%d samples): %s", len(caches), len(self.train_set),
+                        ", ".join(f"{ds.cache_dir} ({len(ds)})" for ds in self.train_sets))
         if self.train_set.feature_cfg != model_cfg.features:
             logger.info("using the training cache's feature config %s (the preset's was %s)",
                         self.train_set.feature_cfg, model_cfg.features)
@@ -262,19 +275,21 @@ class Trainer:
             self.val_set = ShardDataset(cfg.data.val_cache, preload=cfg.data.preload,
                                         expect_features=model_cfg.features)
         if len(self.train_set) < cfg.data.batch_size * self.world:
-            raise ValueError(f"training cache {cfg.data.train_cache} has {len(self.train_set)} samples, fewer than one "
-                             f"global batch ({cfg.data.batch_size} x {self.world} processes)")
+            raise ValueError(f"training cache(s) {cfg.data.train_cache} hold {len(self.train_set)} samples, fewer "
+                             f"than one global batch ({cfg.data.batch_size} x {self.world} processes)")
         self.sampler = ResumableDistributedSampler(self.train_set, num_replicas=self.world, rank=self.rank,
                                                    shuffle=True, seed=cfg.seed, drop_last=True)
         self.steps_per_epoch = self.sampler.num_samples // cfg.data.batch_size
         self.total_steps = int(cfg.max_steps) if cfg.max_steps is not None else cfg.epochs * self.steps_per_epoch
 
-        # 3. model, normalisation statistics
-        self.norm_stats = self._norm_stats()
+        # 3. model, normalisation statistics (fine-tuning keeps the statistics the init_from weights were trained
+        #    with: new ones would silently change what every layer sees)
+        init_ckpt = load_checkpoint_with_state(cfg.init_from)[0] if cfg.init_from else None
+        self.norm_stats = self._norm_stats(init_ckpt)
         self.model = model_factory(model_cfg)
         self.model.set_normalization(self.norm_stats)
-        if cfg.init_from:
-            self._init_weights(cfg.init_from)
+        if init_ckpt is not None:
+            self._init_weights(init_ckpt)
         self.model.to(self.device)
         broadcast_module(self.model, self.world)
         self.params = [p for p in self.model.parameters() if p.requires_grad]
@@ -343,7 +358,30 @@ class Trainer:
             return torch.bfloat16
         return torch.float16
 
-    def _norm_stats(self) -> Dict[str, List[float]]:
+    def _norm_stats(self, init_ckpt: Optional[Checkpoint] = None) -> Dict[str, List[float]]:
+        """The run's normalisation statistics.
+
+        ``init_from`` checkpoint with statistics: those (fine-tuning must not change the inputs' scaling under
+        the pre-trained weights). Else one cache: its manifest's (computed from the shards when it has none);
+        several caches: pooled over their shards (:func:`~nuplan_pidimt.training.shards.combined_norm_stats`;
+        the manifests hold no counts, so their means / stds cannot be pooled exactly).
+        """
+        if init_ckpt is not None:
+            if init_ckpt.norm_stats:
+                if self.is_main:
+                    logger.info("init_from %s: using the checkpoint's normalisation statistics (the weights were "
+                                "trained with them), not the training cache's", init_ckpt.source_path)
+                return {k: [float(x) for x in v] for k, v in init_ckpt.norm_stats.items()}
+            logger.warning("init_from %s has no normalisation statistics; using the training cache's",
+                           init_ckpt.source_path)
+        if len(self.train_sets) > 1:
+            t0 = time.perf_counter()
+            stats = combined_norm_stats(self.train_sets, self.cfg.data.norm_stats_max_shards)
+            if self.is_main:
+                logger.info("normalisation statistics of the %d training caches pooled over their shards "
+                            "(max %s shards) in %.1f s", len(self.train_sets), self.cfg.data.norm_stats_max_shards,
+                            time.perf_counter() - t0)
+            return stats
         stats = self.train_set.manifest.get("norm_stats")
         if stats:
             return {k: [float(x) for x in v] for k, v in stats.items()}
@@ -351,13 +389,18 @@ class Trainer:
         logger.info("training cache manifest has no norm_stats; computing them from the cache")
         return compute_norm_stats(self.train_set.iter_shards())
 
-    def _init_weights(self, path: str) -> None:
-        ckpt, _ = load_checkpoint_with_state(path)
+    def _init_weights(self, ckpt: Checkpoint) -> None:
+        """Load ``init_from`` weights (EMA when present).
+
+        The normaliser then holds ``self.norm_stats``: the checkpoint's own statistics when it has them
+        (:meth:`_norm_stats`), else the training cache's.
+        """
         state = ckpt.ema_state_dict or ckpt.state_dict
         try:
             self.model.load_state_dict(state, strict=True)
         except RuntimeError as e:
-            raise CheckpointError(path, f"init_from weights do not fit the configured model: {e}") from e
+            raise CheckpointError(str(ckpt.source_path), f"init_from weights do not fit the configured model: "
+                                                         f"{e}") from e
         self.model.set_normalization(self.norm_stats)
 
     # --- one optimiser step --------------------------------------------------------------------------------------
@@ -463,7 +506,9 @@ class Trainer:
             "epochs_completed": self.epoch,
             "samples_seen": self.samples_seen,
             "wall_time_s": round(self.wall_s, 1),
-            "train_data": cache_info(self.train_set),
+            # one cache: its info (a dict, as before); several: a list of them in training order
+            "train_data": (cache_info(self.train_sets[0]) if len(self.train_sets) == 1
+                           else [cache_info(ds) for ds in self.train_sets]),
             "val_data": cache_info(self.val_set),
             "val_metrics": self.last_val,
             "val_history": self.val_history[-50:],
@@ -488,7 +533,8 @@ class Trainer:
             "world_size": self.world,
             "seed": self.cfg.seed,
             "batch_size": self.cfg.data.batch_size,
-            "train_fingerprint": self.train_set.manifest.get("fingerprint"),
+            "train_fingerprint": self.train_sets[0].manifest.get("fingerprint"),  # the first cache's (as before)
+            "train_caches": self._train_identity(),
             "last_val": self.last_val,
             "val_history": self.val_history,
         }
@@ -531,9 +577,7 @@ class Trainer:
             logger.warning("resuming with world_size %s / batch_size %s (checkpoint: %s / %s): the data order "
                            "continues approximately, not exactly", self.world, self.cfg.data.batch_size,
                            state.get("world_size"), state.get("batch_size"))
-        if state.get("train_fingerprint") != self.train_set.manifest.get("fingerprint"):
-            logger.warning("resuming on a different training cache (fingerprint %s, checkpoint %s)",
-                           self.train_set.manifest.get("fingerprint"), state.get("train_fingerprint"))
+        self._check_resume_data(path, state)
         self.model.load_state_dict(ckpt.state_dict, strict=True)
         self.norm_stats = ckpt.norm_stats or self.norm_stats
         self.ema.load_state_dict(ckpt.ema_state_dict or ckpt.state_dict, state.get("ema_num_updates", 0))
@@ -552,6 +596,40 @@ class Trainer:
         if self.is_main:
             logger.info("resumed from %s at step %d (epoch %d, batch %d of %d)", path, self.step, self.epoch,
                         self.batch_in_epoch, self.steps_per_epoch)
+
+    def _train_identity(self) -> List[Dict[str, Any]]:
+        """What the data order depends on, per training cache: path, fingerprint, sample count."""
+        return [{"path": str(ds.cache_dir), "fingerprint": ds.manifest.get("fingerprint"), "samples": len(ds)}
+                for ds in self.train_sets]
+
+    def _check_resume_data(self, path: str, state: Mapping[str, Any]) -> None:
+        """The data-order state (sampler epoch and position over the caches' union) only continues on the same
+        cache list. Several caches on either side and any change of their number, order, fingerprints or sample
+        counts -> CheckpointError (paths may differ: caches may move). One cache on both sides with another
+        fingerprint -> a warning, as before multi-cache training existed."""
+        now = self._train_identity()
+        saved = state.get("train_caches")
+        if saved is None:  # a checkpoint from before multi-cache training: one cache, its fingerprint only
+            saved = [{"path": None, "fingerprint": state.get("train_fingerprint"), "samples": None}]
+        if len(saved) == 1 and len(now) == 1:
+            if saved[0].get("fingerprint") != now[0]["fingerprint"]:
+                logger.warning("resuming on a different training cache (fingerprint %s, checkpoint %s)",
+                               now[0]["fingerprint"], saved[0].get("fingerprint"))
+            return
+
+        def key(c: Mapping[str, Any]) -> Tuple[Any, Any]:
+            return c.get("fingerprint"), c.get("samples")
+
+        if len(saved) != len(now) or any(key(a) != key(b) for a, b in zip(saved, now)):
+            def fmt(cs: List[Mapping[str, Any]]) -> List[str]:
+                return [f"{c.get('path')} (fingerprint {c.get('fingerprint')}, {c.get('samples')} samples)"
+                        for c in cs]
+
+            raise CheckpointError(path, f"was trained on the training cache list {fmt(saved)}, configured is "
+                                        f"{fmt(now)}: the data order (sampler epoch / position over the caches' "
+                                        f"union) cannot continue on another cache list. Resume with the "
+                                        f"checkpoint's data.train_cache list (same order), or start a new run "
+                                        f"from its weights with init_from=")
 
     # --- the loop ------------------------------------------------------------------------------------------------
     def _epoch_loader(self) -> DataLoader:

@@ -18,7 +18,8 @@ model_overrides: null           # nested ModelConfig fields, e.g. "model_overrid
 residual_scale_depth: null      # null -> preset's; true scales deeper residual branches (paper IV, (d))
 
 data:
-  train_cache: ???              # `pidimt cache` output of the training split
+  train_cache: ???              # `pidimt cache` output of the training split, or a list of them trained on as
+                                # their union (same feature config): data.train_cache=[/cache/a,/cache/b]
   val_cache: null               # ... of the validation split (null -> no validation)
   batch_size: 32                # per process; global batch = batch_size * WORLD_SIZE
   num_workers: 0                # DataLoader worker processes
