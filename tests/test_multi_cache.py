@@ -210,3 +210,21 @@ def test_pidimt_train_on_a_cache_list_runs_and_resumes(caches: Path, tmp_path: P
     twice = [a if not a.startswith("data.train_cache=") else f"data.train_cache=[{caches / 'a'},{caches / 'a'}]"
              for a in argv]
     assert twice != argv and pidimt(twice + ["max_steps=3"]) != 0  # a cache listed twice: a config error
+
+
+# --- TrainConfig on the shared dict -> dataclass mapper ---------------------------------------------------------
+def test_train_config_from_dict_names_the_section_and_round_trips() -> None:
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['batchsize'\].*in section 'data'"):
+        TrainConfig.from_dict({"output_dir": "/o", "data": {"batchsize": 2}})
+    with pytest.raises(ValueError, match=r"optim.betas must be two values.*in section 'optim'"):
+        TrainConfig.from_dict({"output_dir": "/o", "optim": {"betas": [0.9, 1.5]}})
+    with pytest.raises(ValueError, match=r"OptimConfig expects a mapping, got str.*in section 'optim'"):
+        TrainConfig.from_dict({"output_dir": "/o", "optim": "adamw"})
+    nulls = TrainConfig.from_dict({"output_dir": "/o", "data": None, "model_overrides": None})
+    assert nulls.data == DataConfig() and nulls.model_overrides == {}
+    cfg = TrainConfig.from_dict({"output_dir": "/o", "optim": {"betas": [0.8, 0.9]},
+                                 "data": {"train_cache": ["/c/a", "/c/b"]}, "schedule": {"lr": 1e-3}})
+    assert cfg.optim.betas == (0.8, 0.9)  # a tuple from the type hint
+    plain = cfg.to_dict()
+    assert plain["optim"]["betas"] == [0.8, 0.9] and json.loads(json.dumps(plain)) == plain
+    assert TrainConfig.from_dict(plain) == cfg

@@ -4,10 +4,11 @@ from __future__ import annotations
 import copy
 import dataclasses
 import os
+import typing
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
 
-from nuplan_pidimt.config import ModelConfig, get_preset
+from nuplan_pidimt.config import ModelConfig, dataclass_from_dict, get_preset, to_plain
 from nuplan_pidimt.training.augment import AugmentConfig
 from nuplan_pidimt.training.schedules import ScheduleConfig
 
@@ -146,31 +147,34 @@ class TrainConfig:
         return ModelConfig.from_dict(d)
 
     def to_dict(self) -> Dict[str, Any]:
-        d = dataclasses.asdict(self)
-        d["optim"]["betas"] = list(self.optim.betas)
-        return d
+        """Plain nested dict (JSON/YAML-safe: tuples become lists); inverse of :meth:`from_dict`."""
+        return to_plain(self)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "TrainConfig":
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"train config: unknown key(s) {unknown}; known: {sorted(known)}")
+        """Build from a plain / OmegaConf mapping (:func:`nuplan_pidimt.config.dataclass_from_dict`).
+
+        Hydra's ``null`` for a section or for ``model_overrides`` means its defaults. A ValueError from a section
+        (unknown key, bad value) names the section.
+        """
+        if not isinstance(d, Mapping):
+            raise ValueError(f"train config must be a mapping, got {type(d).__name__}")
         kwargs = dict(d)
-        subs = {"data": DataConfig, "optim": OptimConfig, "schedule": ScheduleConfig, "augment": AugmentConfig}
-        for key, sub_cls in subs.items():
-            if key in kwargs and not isinstance(kwargs[key], sub_cls):
-                sub = dict(kwargs[key] or {})
-                sub_known = {f.name for f in dataclasses.fields(sub_cls)}
-                bad = sorted(set(sub) - sub_known)
-                if bad:
-                    raise ValueError(f"train config: unknown key(s) {bad} in {key!r}; known: {sorted(sub_known)}")
-                if key == "optim" and "betas" in sub:
-                    sub["betas"] = tuple(sub["betas"])
-                kwargs[key] = sub_cls(**sub)
-        if kwargs.get("model_overrides") is None:
+        if kwargs.get("model_overrides", {}) is None:
             kwargs["model_overrides"] = {}
-        return cls(**kwargs)
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            sub_cls = hints[f.name]
+            if f.name not in kwargs or not (isinstance(sub_cls, type) and dataclasses.is_dataclass(sub_cls)):
+                continue
+            try:
+                kwargs[f.name] = dataclass_from_dict(sub_cls, kwargs[f.name] if kwargs[f.name] is not None else {})
+            except ValueError as e:
+                raise ValueError(f"train config: {e} (in section {f.name!r})") from e
+        try:
+            return dataclass_from_dict(cls, kwargs)
+        except ValueError as e:
+            raise ValueError(f"train config: {e}") from e
 
 
 def _deep_update(base: Dict[str, Any], new: Mapping[str, Any], where: str) -> None:
