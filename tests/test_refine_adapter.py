@@ -245,3 +245,19 @@ def test_agents_array_attaches_predictions_by_track():
     # no prediction: constant velocity (0, 1 m/s) from (0, 5)
     np.testing.assert_allclose(agents.predictions[i_bike, :, 1], 5.0 + np.arange(1, 6) * 0.1)
     assert agents.types[i_bike] == AgentType.BICYCLE
+
+
+def test_ego_history_array_samples_the_driven_past_on_the_grid():
+    # 0.05 s buffer (20 Hz) over 1 s, accelerating at 1 m/s^2 from 5 m/s; want 0.1 s rows, oldest first
+    states = [ego_state(x=float(k), y=0.0, h=0.0, v=5.0 + 0.05 * k, t_us=50_000 * k, accel=1.0) for k in range(21)]
+    hist = ra.ego_history_array(states, DT, max_steps=5)
+    assert hist.shape == (5, len(StateIndex))
+    np.testing.assert_allclose(hist[:, StateIndex.X], [10.0, 12.0, 14.0, 16.0, 18.0])  # t = 0.5 .. 0.9 s
+    np.testing.assert_allclose(hist[:, StateIndex.VELOCITY], [5.5, 5.6, 5.7, 5.8, 5.9])
+    np.testing.assert_allclose(hist[:, StateIndex.ACCELERATION], 1.0)
+    # asking for more than the buffer holds gives what is there (10 rows before now), a gap stops the run
+    assert len(ra.ego_history_array(states, DT, max_steps=30)) == 10
+    gappy = states[:12] + states[16:]  # frames at 0.60 .. 0.75 s missing
+    assert len(ra.ego_history_array(gappy, DT, max_steps=5)) == 2  # 0.9, 0.8 s found; 0.7 s is not
+    assert ra.ego_history_array(states[-1:], DT, max_steps=5) is None
+    assert ra.ego_history_array(states, DT, max_steps=0) is None

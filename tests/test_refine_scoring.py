@@ -234,3 +234,50 @@ def test_ttc_fast_path_matches_brute_force(seed):
     if seed == 2:  # a proposal without any at-fault collision still fails TTC here
         assert fast[2] == 0.0 and np.isinf(res.first_at_fault_s[2])
     np.testing.assert_array_equal(fast, ref)
+
+
+def _braking_proposal_and_history(history_accel_mps2):
+    """A proposal braking at -3 m/s^2 from 10 m/s, and 1.5 s of driven past at ``history_accel_mps2``."""
+    t = np.arange(T + 1) * DT
+    v = np.maximum(10.0 - 3.0 * t, 0.0)
+    x = np.concatenate([[0.0], np.cumsum(v[:-1] * DT)])
+    proposal = states_from(x, 0.0, v, accel=np.where(v > 0, -3.0, 0.0))
+    h = 15
+    tp = -np.arange(h, 0, -1) * DT  # [-1.5 .. -0.1] s
+    hist = np.zeros((h, len(StateIndex)))
+    hist[:, StateIndex.VELOCITY] = 10.0 + history_accel_mps2 * tp
+    hist[:, StateIndex.X] = 10.0 * tp + 0.5 * history_accel_mps2 * tp ** 2
+    hist[:, StateIndex.ACCELERATION] = history_accel_mps2
+    return proposal, hist
+
+
+def test_history_comfort_catches_an_acceleration_jump():
+    # +2 m/s^2 in the past, -3 m/s^2 from now: a 5 m/s^2 step. The Savitzky-Golay slope (window 15, poly 2 ->
+    # the linear-fit weights i / sum(i^2), i = -7..7) of a step h at the window centre is h * 28 / 280 / dt = 5 m/s^3
+    # > 4.13 (max |lon jerk|). The proposal alone has a constant deceleration: comfortable.
+    proposal, hist = _braking_proposal_and_history(2.0)
+    assert is_comfortable(proposal, DT, D, ComfortConfig())[0] == 1.0
+    assert is_comfortable(proposal, DT, D, ComfortConfig(), history=hist)[0] == 1.0  # history_s = 0: ignored
+    cfg = ComfortConfig(history_s=1.0)
+    assert is_comfortable(proposal, DT, D, cfg, history=hist)[0] == 0.0
+    from nuplan_pidimt.refine.scoring.comfort import comfort_metrics
+    past = np.broadcast_to(hist[-10:], (1, 10, len(StateIndex)))
+    jerk = comfort_metrics(np.concatenate([past, proposal], axis=1), DT, D, cfg)["lon_jerk"][0]
+    assert np.min(jerk) == pytest.approx(-5.0, abs=0.6)
+    # the same braking after a past already braking at -3 m/s^2 is smooth
+    proposal, hist = _braking_proposal_and_history(-3.0)
+    assert is_comfortable(proposal, DT, D, cfg, history=hist)[0] == 1.0
+    # the scorer passes its history through
+    s = ProposalScorer(Occupancy(forecast_agents(AgentsArray.empty(), 80, DT), []), AREA, LaneIndex(LANES),
+                       CENTERLINE, DIMS, DT, ScoringConfig(comfort=cfg), ego_history=_braking_proposal_and_history(2.0)[1])
+    assert s.score(proposal).metrics["comfort"][0] == 0.0
+
+
+def test_history_comfort_ignores_a_violation_in_the_past_alone():
+    # a past with a hard jerk 1 s ago but a smooth junction: bounds are checked from now on only
+    proposal, hist = _braking_proposal_and_history(-3.0)
+    hist[:3, StateIndex.ACCELERATION] = 2.0  # 1.5 .. 1.3 s ago: beyond the half-window (0.7 s) seen from now
+    from nuplan_pidimt.refine.scoring.comfort import comfort_metrics
+    whole = comfort_metrics(np.concatenate([hist[None], proposal], axis=1), DT, D, ComfortConfig())
+    assert np.abs(whole["lon_jerk"][0, :15]).max() > 4.13  # the past alone does violate the bound
+    assert is_comfortable(proposal, DT, D, ComfortConfig(history_s=1.5), history=hist)[0] == 1.0

@@ -34,6 +34,7 @@ from nuplan_pidimt.refine import (
     RefineInputs,
     Refiner,
     RefineResult,
+    StateIndex,
     VehicleDims,
 )
 from nuplan_pidimt.refine.observation.centerline import (
@@ -76,6 +77,40 @@ def ego_array(ego_state: EgoState) -> np.ndarray:
                      dyn.rear_axle_velocity_2d.x, dyn.rear_axle_velocity_2d.y,
                      dyn.rear_axle_acceleration_2d.x, dyn.rear_axle_acceleration_2d.y,
                      ego_state.tire_steering_angle, dyn.angular_velocity], dtype=np.float64)
+
+
+def ego_history_array(ego_states: Sequence[EgoState], dt_s: float, max_steps: int) -> Optional[np.ndarray]:
+    """The driven past before the last state of ``ego_states`` -> [H, len(StateIndex)] rear-axle states at ``dt_s``
+    spacing, oldest first, H <= ``max_steps`` (the longest run of frames found at now - k dt, within dt / 4).
+
+    :return: None when no earlier frame is on the grid or a value is not finite (the comfort check then looks at
+        the proposals alone).
+    """
+    if max_steps <= 0 or len(ego_states) < 2:
+        return None
+    times = np.array([s.time_point.time_s for s in ego_states], dtype=np.float64)
+    now = times[-1]
+    rows: List[np.ndarray] = []
+    for k in range(1, max_steps + 1):
+        i = int(np.argmin(np.abs(times[:-1] - (now - k * dt_s))))
+        if abs(times[i] - (now - k * dt_s)) > dt_s / 4:
+            break
+        s = ego_states[i]
+        dyn = s.dynamic_car_state
+        row = np.zeros(len(StateIndex))
+        row[StateIndex.X], row[StateIndex.Y] = s.rear_axle.x, s.rear_axle.y
+        row[StateIndex.HEADING] = s.rear_axle.heading
+        row[StateIndex.VELOCITY] = dyn.rear_axle_velocity_2d.x
+        row[StateIndex.ACCELERATION] = dyn.rear_axle_acceleration_2d.x
+        row[StateIndex.STEERING_ANGLE] = s.tire_steering_angle
+        row[StateIndex.STEERING_RATE] = dyn.tire_steering_rate
+        row[StateIndex.YAW_RATE] = dyn.angular_velocity
+        row[StateIndex.YAW_ACCEL] = dyn.angular_acceleration
+        rows.append(row)
+    if not rows:
+        return None
+    out = np.stack(rows[::-1])  # oldest first
+    return out if np.all(np.isfinite(out)) else None
 
 
 def vehicle_dims(params: VehicleParameters) -> VehicleDims:
@@ -254,13 +289,14 @@ def build_refine_inputs(ego_state: EgoState, observation: DetectionsTracks, map_
                         learned_trajectory_global: Optional[np.ndarray] = None,
                         cfg: RefineAdapterConfig = RefineAdapterConfig(), unknown_speed_limit_mps: float = 15.0,
                         graph: Optional[LaneGraph] = None, map_cache: Optional[MapCache] = None,
-                        predictions_by_track: Optional[Mapping[str, np.ndarray]] = None, dt_s: float = 0.1
-                        ) -> RefineInputs:
+                        predictions_by_track: Optional[Mapping[str, np.ndarray]] = None, dt_s: float = 0.1,
+                        ego_history: Optional[np.ndarray] = None) -> RefineInputs:
     """Everything the refiner needs for one step, from devkit objects.
 
     :param graph: the route's lane graph (built here when None; the map is static, so callers cache it).
     :param map_cache: reused drivable area / lanes (built fresh when None).
     :param predictions_by_track: optional predicted global poses per track token (see :func:`agents_array`).
+    :param ego_history: optional driven past (:func:`ego_history_array`), for the comfort check.
     :raises ValueError: when the route has no lanes near the ego (the planner falls back).
     """
     ego = ego_array(ego_state)
@@ -287,6 +323,7 @@ def build_refine_inputs(ego_state: EgoState, observation: DetectionsTracks, map_
         red_light_polygons=red_light_polygons(map_api, traffic_light_data, route_roadblock_ids),
         learned_trajectory=learned_trajectory_global,
         time_s=ego_state.time_point.time_s,
+        ego_history=ego_history,
     )
 
 
@@ -318,7 +355,8 @@ class DevkitRefiner:
     def refine_step(self, ego_state: EgoState, observation: DetectionsTracks, route: Sequence[str],
                     traffic_light_data: Optional[Sequence[TrafficLightStatusData]],
                     plan_ego_frame: Optional[np.ndarray],
-                    predictions_ego_frame: Optional[Mapping[str, np.ndarray]] = None) -> np.ndarray:
+                    predictions_ego_frame: Optional[Mapping[str, np.ndarray]] = None,
+                    ego_history: Optional[np.ndarray] = None) -> np.ndarray:
         """One step -> refined ego-frame plan [T, 3] (T = the refiner's output steps).
 
         :param predictions_ego_frame: optional track token -> [T, 3] predicted box-centre poses in the ego frame
@@ -331,7 +369,7 @@ class DevkitRefiner:
                  for k, v in (predictions_ego_frame or {}).items()}
         inputs = build_refine_inputs(ego_state, observation, self.map_api, route, traffic_light_data, learned,
                                      self.adapter_cfg, self.cfg.unknown_speed_limit_mps, self.graph_for(route),
-                                     self._map_cache, preds or None, self.cfg.dt_s)
+                                     self._map_cache, preds or None, self.cfg.dt_s, ego_history)
         self.last_result = self.refiner(inputs)
         return global_to_ego(self.last_result.trajectory[1:, :3], pose)
 
@@ -342,8 +380,12 @@ class DevkitRefiner:
         neighbour predictions by track token (ego frame)."""
         ego_state, observation = current_input.history.current_state
         route = list(raw.route_roadblock_ids)
+        history = None
+        steps = int(round(self.cfg.scoring.comfort.history_s / self.cfg.dt_s))
+        if steps > 0:
+            history = ego_history_array(list(current_input.history.ego_states), self.cfg.dt_s, steps)
         return self.refine_step(ego_state, observation, route, current_input.traffic_light_data, plan,
-                                predictions_ego_frame)
+                                predictions_ego_frame, history)
 
 
 def build_refiner(settings: Mapping[str, Any], initialization: Any, features_cfg: Any = None) -> DevkitRefiner:

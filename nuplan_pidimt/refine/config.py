@@ -124,8 +124,14 @@ class ComfortConfig:
     poly_order: int = 2
     yaw_window: int = 5  # window of yaw rate / yaw acceleration (devkit approximate_derivatives default)
     yaw_accel_poly_order: int = 3  # devkit ego_yaw_acceleration: poly_order 3, deriv 2
+    # [s] of the driven past (RefineInputs.ego_history) put before every proposal when its comfort is checked, as
+    # the devkit checks the whole driven trajectory: a proposal whose acceleration or yaw rate jumps away from what
+    # the ego was doing fails comfort at the junction. Bounds are checked from now on only. 0 = PDM-Closed (the
+    # proposal alone); also 0 in effect when the inputs carry no history.
+    history_s: float = 0.0
 
     def __post_init__(self) -> None:
+        _check(self.history_s >= 0, f"ComfortConfig.history_s must be >= 0, got {self.history_s}")
         _check(self.min_lon_accel_mps2 < 0 < self.max_lon_accel_mps2,
                f"ComfortConfig needs min_lon_accel < 0 < max_lon_accel, got {self.min_lon_accel_mps2}, "
                f"{self.max_lon_accel_mps2}")

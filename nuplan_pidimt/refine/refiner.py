@@ -122,7 +122,7 @@ def refine(inputs: RefineInputs, cfg: Optional[RefineConfig] = None) -> RefineRe
 
     # 5. scores
     scorer = ProposalScorer(occupancy, inputs.drivable_area, LaneIndex(inputs.lanes), centerline, dims, cfg.dt_s,
-                            cfg.scoring)
+                            cfg.scoring, ego_history=inputs.ego_history)
     result = scorer.score(states)
     lap("scoring")
 

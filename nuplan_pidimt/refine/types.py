@@ -148,6 +148,8 @@ class RefineInputs:
     :ivar lanes: lanes and lane connectors near the ego (driving direction, speed limits, multiple-lane test).
     :ivar red_light_polygons: red-light lane connectors on the route; they act as static obstacles.
     :ivar learned_trajectory: [T, 3] the diffusion plan at ``dt_s`` after now (None in refine-only mode).
+    :ivar ego_history: optional [H, len(StateIndex)] the driven past at ``dt_s`` spacing, oldest first, ending one
+        step before now (rear axle); used by the comfort check (``ComfortConfig.history_s``).
     """
 
     ego_state: np.ndarray
@@ -160,6 +162,7 @@ class RefineInputs:
     red_light_polygons: List[BaseGeometry] = field(default_factory=list)
     learned_trajectory: Optional[np.ndarray] = None
     time_s: float = 0.0
+    ego_history: Optional[np.ndarray] = None
 
     def __post_init__(self) -> None:
         self.ego_state = np.asarray(self.ego_state, dtype=np.float64).reshape(-1)
@@ -182,6 +185,13 @@ class RefineInputs:
                 raise ValueError(f"RefineInputs.learned_trajectory must be [T>=2, 3], got "
                                  f"{self.learned_trajectory.shape}")
             self.learned_trajectory = self.learned_trajectory[:, :3]
+        if self.ego_history is not None:
+            self.ego_history = np.asarray(self.ego_history, dtype=np.float64)
+            if self.ego_history.ndim != 2 or self.ego_history.shape[1] != len(StateIndex):
+                raise ValueError(f"RefineInputs.ego_history must be [H, {len(StateIndex)}] (StateIndex columns), got "
+                                 f"{self.ego_history.shape}")
+            if not np.all(np.isfinite(self.ego_history)):
+                raise ValueError("RefineInputs.ego_history must be finite")
 
 
 @dataclass

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
+from typing import Optional
 
 import numpy as np
 
@@ -78,9 +79,24 @@ def comfort_metrics(states: np.ndarray, dt_s: float, rear_axle_to_center_m: floa
     }
 
 
-def is_comfortable(states: np.ndarray, dt_s: float, rear_axle_to_center_m: float, cfg: ComfortConfig) -> np.ndarray:
-    """[N] 1.0 where every comfort quantity stays within its bound over the whole horizon, else 0.0."""
+def is_comfortable(states: np.ndarray, dt_s: float, rear_axle_to_center_m: float, cfg: ComfortConfig,
+                   history: Optional[np.ndarray] = None) -> np.ndarray:
+    """[N] 1.0 where every comfort quantity stays within its bound over the whole horizon, else 0.0.
+
+    :param states: [N, T+1, len(StateIndex)], row 0 = now.
+    :param history: optional [H, len(StateIndex)] driven past states at ``dt_s`` (oldest first, ending one step
+        before now). Its last ``round(cfg.history_s / dt_s)`` rows are put before every proposal, so the smoothing
+        windows see the junction between what the ego did and what the proposal does; bounds are checked from now on.
+    """
+    h = 0
+    if history is not None and cfg.history_s > 0:
+        h = min(int(round(cfg.history_s / dt_s)), len(history))
+    if h > 0:
+        past = np.broadcast_to(np.asarray(history, dtype=np.float64)[-h:], (states.shape[0], h, states.shape[2]))
+        states = np.concatenate([past, states], axis=1)  # [N, h + T + 1, S]
     m = comfort_metrics(states, dt_s, rear_axle_to_center_m, cfg)
+    if h > 0:
+        m = {k: v[:, h:] for k, v in m.items()}
     ok = ((m["lon_accel"] >= cfg.min_lon_accel_mps2) & (m["lon_accel"] <= cfg.max_lon_accel_mps2)
           & (np.abs(m["lat_accel"]) <= cfg.max_abs_lat_accel_mps2)
           & (np.abs(m["jerk"]) <= cfg.max_abs_jerk_mps3)

@@ -13,7 +13,7 @@ Shapes: N proposals, T+1 states, O objects.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Dict
+from typing import Dict, Optional
 
 import numpy as np
 import shapely
@@ -48,11 +48,14 @@ class ProposalScorer:
 
     :param drivable_area: union of drivable polygons (prepared here).
     :param centerline: the route centerline (progress is measured along it).
+    :param ego_history: optional [H, len(StateIndex)] driven past states (see :func:`is_comfortable`).
     """
 
     def __init__(self, occupancy: Occupancy, drivable_area: BaseGeometry, lanes: LaneIndex, centerline: Path,
-                 ego_dims: VehicleDims, dt_s: float, cfg: ScoringConfig) -> None:
+                 ego_dims: VehicleDims, dt_s: float, cfg: ScoringConfig,
+                 ego_history: Optional[np.ndarray] = None) -> None:
         self.occ, self.area, self.lanes, self.centerline = occupancy, drivable_area, lanes, centerline
+        self.ego_history = ego_history  # [H, len(StateIndex)] driven past, for the comfort junction check
         shapely.prepare(self.area)
         self.dims, self.dt, self.cfg = ego_dims, dt_s, cfg
 
@@ -179,7 +182,7 @@ class ProposalScorer:
         ttc = np.where(np.isfinite(first_at_fault), 0.0, ttc)
 
         # 7. comfort
-        comfort = is_comfortable(states, dt, dims.rear_axle_to_center_m, cfg.comfort)
+        comfort = is_comfortable(states, dt, dims.rear_axle_to_center_m, cfg.comfort, self.ego_history)
 
         multiplicative = collision * drivable * direction * (speed_limit if cfg.use_speed_limit else 1.0)
         valid = multiplicative > 0
