@@ -24,6 +24,8 @@ data:
   batch_size: 32                # per process; global batch = batch_size * WORLD_SIZE
   num_workers: 0                # DataLoader worker processes
   preload: false                # true: read all shards into RAM (small caches)
+  norm_stats_max_shards: 64     # several train caches: normalisation statistics pooled over at most this many
+                                # shards, evenly spaced (null -> every shard: exact)
 
 optim:
   weight_decay: 0.01
