@@ -186,3 +186,22 @@ def test_without_lanes_direction_and_speed_gates_are_neutral():
     res = refine(inputs, RefineConfig())
     assert np.all(res.metrics["driving_direction"] == 1.0) and np.all(res.metrics["speed_limit"] == 1.0)
     assert np.all(np.isfinite(res.trajectory)) and res.scores.max() > 0.9
+
+
+def test_tie_preference_decides_between_equal_scores():
+    # the learned plan is the 10 m/s lane-keeping the ego does anyway, on an empty road with a 10 m/s limit:
+    # raw plan, learned path x IDM at 1.0 and centerline x IDM at 1.0 all score 1 (same progress, no violation)
+    inputs = with_agents(straight_road_scene(with_learned=True, ego_speed_mps=10.0), np.zeros((0, 5)))
+    inputs.centerline_speed_limits_mps = np.full(len(inputs.centerline), 10.0)
+    t = np.arange(1, 81) * 0.1
+    inputs.learned_trajectory = np.stack([10.0 * t, np.zeros(80), np.zeros(80)], axis=1)
+    learned = refine(inputs, RefineConfig())
+    rules = refine(inputs, RefineConfig(tie_preference="rules"))
+    np.testing.assert_allclose(learned.scores, rules.scores)
+    best = learned.scores.max()
+    tied = set(ProposalKind(int(k)) for k in learned.proposal_kinds[np.isclose(learned.scores, best, atol=0, rtol=0)])
+    assert {ProposalKind.RAW_LEARNED, ProposalKind.CENTERLINE} <= tied
+    assert learned.kind == ProposalKind.RAW_LEARNED
+    assert rules.kind == ProposalKind.CENTERLINE and rules.proposal_lateral_offsets_m[rules.best_index] == 0.0
+    with pytest.raises(ValueError, match="tie_preference"):
+        RefineConfig(tie_preference="centerline")

@@ -18,6 +18,7 @@ from typing import Any, Dict, Mapping, Tuple
 from nuplan_pidimt.config import dataclass_from_dict, to_plain
 
 REFINE_MODES = ("refine", "refine_only")
+TIE_PREFERENCES = ("learned", "rules")
 FORECAST_MODES = ("constant_velocity", "predictions")
 
 
@@ -195,6 +196,9 @@ class RefineConfig:
     unknown_speed_limit_mps: float = 15.0  # [m/s] lanes without a limit
     emergency_brake_ttc_s: float = 2.0  # [s] brake when the best proposal hits (at fault) within this time
     emergency_decel_mps2: float = 4.0  # [m/s^2] deceleration of the emergency-brake trajectory
+    # among proposals of equal score: "learned" = the raw learned plan, then its path, then the centerline (the raw
+    # plan "wins" every tie); "rules" = the centerline first, then the learned path, then the raw plan
+    tie_preference: str = "learned"
     idm: IDMConfig = field(default_factory=IDMConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     motion_model: MotionModelConfig = field(default_factory=MotionModelConfig)
@@ -203,6 +207,8 @@ class RefineConfig:
 
     def __post_init__(self) -> None:
         _check(self.mode in REFINE_MODES, f"RefineConfig.mode must be one of {REFINE_MODES}, got {self.mode!r}")
+        _check(self.tie_preference in TIE_PREFERENCES,
+               f"RefineConfig.tie_preference must be one of {TIE_PREFERENCES}, got {self.tie_preference!r}")
         _check(self.forecast in FORECAST_MODES,
                f"RefineConfig.forecast must be one of {FORECAST_MODES}, got {self.forecast!r}")
         _check(self.dt_s > 0, f"RefineConfig.dt_s must be > 0, got {self.dt_s}")

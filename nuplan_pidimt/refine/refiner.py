@@ -22,9 +22,12 @@ from nuplan_pidimt.refine.scoring.scorer import ProposalScorer
 from nuplan_pidimt.refine.simulation.tracker import simulate
 from nuplan_pidimt.refine.types import EgoIndex, ProposalKind, RefineInputs, RefineResult, StateIndex
 
-# Preference among equal scores: the learned plan first, then its path, then the centerline; within a kind the
-# smallest lateral offset, then the proposal order.
-_TIE_ORDER = {ProposalKind.RAW_LEARNED: 0, ProposalKind.LEARNED_PATH: 1, ProposalKind.CENTERLINE: 2}
+# Preference among equal scores (RefineConfig.tie_preference): by kind, then within a kind the smallest lateral
+# offset, then the proposal order.
+_TIE_ORDER = {
+    "learned": {ProposalKind.RAW_LEARNED: 0, ProposalKind.LEARNED_PATH: 1, ProposalKind.CENTERLINE: 2},
+    "rules": {ProposalKind.CENTERLINE: 0, ProposalKind.LEARNED_PATH: 1, ProposalKind.RAW_LEARNED: 2},
+}
 
 
 def poses_to_states(poses: np.ndarray, velocity: np.ndarray, acceleration: np.ndarray, dt_s: float,
@@ -127,7 +130,8 @@ def refine(inputs: RefineInputs, cfg: Optional[RefineConfig] = None) -> RefineRe
     lap("scoring")
 
     # 6. best proposal, emergency brake, output over the full horizon
-    tie = np.array([_TIE_ORDER[ProposalKind(k)] for k in proposals.kinds])
+    tie_order = _TIE_ORDER[cfg.tie_preference]
+    tie = np.array([tie_order[ProposalKind(k)] for k in proposals.kinds])
     offset = np.nan_to_num(np.abs(proposals.lateral_offsets_m), nan=0.0)
     order = np.lexsort((np.arange(len(tie)), offset, tie, -result.scores))
     best = int(order[0])

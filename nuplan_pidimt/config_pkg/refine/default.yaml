@@ -9,6 +9,7 @@ forecast: constant_velocity   # constant_velocity | predictions (the model's nei
 unknown_speed_limit_mps: 15.0 # [m/s] lanes without a limit
 emergency_brake_ttc_s: 2.0    # [s] brake when the best proposal collides (at fault) within this time
 emergency_decel_mps2: 4.0     # [m/s^2] deceleration of the emergency brake
+tie_preference: learned       # equal scores: learned (raw plan > learned path > centerline) | rules (the reverse)
 idm:
   target_speed_fractions: [0.2, 0.4, 0.6, 0.8, 1.0]  # x lane speed limit
   min_gap_m: 1.0              # [m] s0
@@ -71,3 +72,5 @@ scoring:
     poly_order: 2
     yaw_window: 5
     yaw_accel_poly_order: 3
+    history_s: 0.0                     # [s] of the driven past put before each proposal for the comfort check
+                                       # (0 = PDM-Closed: the proposal alone)
