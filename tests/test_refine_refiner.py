@@ -205,3 +205,30 @@ def test_tie_preference_decides_between_equal_scores():
     assert rules.kind == ProposalKind.CENTERLINE and rules.proposal_lateral_offsets_m[rules.best_index] == 0.0
     with pytest.raises(ValueError, match="tie_preference"):
         RefineConfig(tie_preference="centerline")
+
+
+def test_tie_tolerance_keeps_the_zero_offset_when_an_offset_gains_little(monkeypatch):
+    # hand-made scores through a patched scorer: the +1 m learned path beats the 0 m one by 0.001
+    from nuplan_pidimt.refine import refiner as refiner_module
+
+    inputs = with_agents(straight_road_scene(with_learned=True, ego_speed_mps=10.0), np.zeros((0, 5)))
+    base = refine(inputs, RefineConfig())
+    kinds, offsets = base.proposal_kinds, base.proposal_lateral_offsets_m
+    scores = np.full(len(kinds), 0.5)
+    plus = int(np.flatnonzero((kinds == ProposalKind.LEARNED_PATH) & (offsets == 1.0))[0])
+    zero = int(np.flatnonzero((kinds == ProposalKind.LEARNED_PATH) & (offsets == 0.0))[0])
+    scores[plus], scores[zero] = 1.0, 0.999
+
+    original = refiner_module.ProposalScorer.score
+
+    def patched(self, states):
+        res = original(self, states)
+        res.scores = scores.copy()
+        return res
+
+    monkeypatch.setattr(refiner_module.ProposalScorer, "score", patched)
+    assert refine(inputs, RefineConfig()).best_index == plus  # exact: the best score wins
+    assert refine(inputs, RefineConfig(tie_tolerance=0.01)).best_index == zero
+    assert refine(inputs, RefineConfig(tie_tolerance=0.0005)).best_index == plus
+    with pytest.raises(ValueError, match="tie_tolerance"):
+        RefineConfig(tie_tolerance=-0.1)

@@ -199,6 +199,9 @@ class RefineConfig:
     # among proposals of equal score: "learned" = the raw learned plan, then its path, then the centerline (the raw
     # plan "wins" every tie); "rules" = the centerline first, then the learned path, then the raw plan
     tie_preference: str = "learned"
+    # proposals within this of the best score count as tied (then tie_preference, then the smallest lateral offset
+    # decides): a learned-path offset that buys 0.1 % more progress does not replace the plan it offsets; 0 = exact
+    tie_tolerance: float = 0.0
     idm: IDMConfig = field(default_factory=IDMConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     motion_model: MotionModelConfig = field(default_factory=MotionModelConfig)
@@ -209,6 +212,7 @@ class RefineConfig:
         _check(self.mode in REFINE_MODES, f"RefineConfig.mode must be one of {REFINE_MODES}, got {self.mode!r}")
         _check(self.tie_preference in TIE_PREFERENCES,
                f"RefineConfig.tie_preference must be one of {TIE_PREFERENCES}, got {self.tie_preference!r}")
+        _check(0.0 <= self.tie_tolerance < 1.0, f"RefineConfig.tie_tolerance must be in [0, 1), got {self.tie_tolerance}")
         _check(self.forecast in FORECAST_MODES,
                f"RefineConfig.forecast must be one of {FORECAST_MODES}, got {self.forecast!r}")
         _check(self.dt_s > 0, f"RefineConfig.dt_s must be > 0, got {self.dt_s}")

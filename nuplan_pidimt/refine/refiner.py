@@ -133,7 +133,8 @@ def refine(inputs: RefineInputs, cfg: Optional[RefineConfig] = None) -> RefineRe
     tie_order = _TIE_ORDER[cfg.tie_preference]
     tie = np.array([tie_order[ProposalKind(k)] for k in proposals.kinds])
     offset = np.nan_to_num(np.abs(proposals.lateral_offsets_m), nan=0.0)
-    order = np.lexsort((np.arange(len(tie)), offset, tie, -result.scores))
+    tied = result.scores >= result.scores.max() - cfg.tie_tolerance  # the best, and those within the tolerance
+    order = np.lexsort((np.arange(len(tie)), offset, tie, ~tied))
     best = int(order[0])
     kind = ProposalKind(int(proposals.kinds[best]))
     emergency = bool(result.first_at_fault_s[best] <= cfg.emergency_brake_ttc_s)

@@ -10,6 +10,7 @@ unknown_speed_limit_mps: 15.0 # [m/s] lanes without a limit
 emergency_brake_ttc_s: 2.0    # [s] brake when the best proposal collides (at fault) within this time
 emergency_decel_mps2: 4.0     # [m/s^2] deceleration of the emergency brake
 tie_preference: learned       # equal scores: learned (raw plan > learned path > centerline) | rules (the reverse)
+tie_tolerance: 0.0            # scores within this of the best count as equal (then the smallest lateral offset)
 idm:
   target_speed_fractions: [0.2, 0.4, 0.6, 0.8, 1.0]  # x lane speed limit
   min_gap_m: 1.0              # [m] s0
