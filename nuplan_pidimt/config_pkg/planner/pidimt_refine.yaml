@@ -14,6 +14,13 @@ pidimt_refine:
   refine:                    # PDM-style refinement (nuplan_pidimt.refine; defaults: config/refine/default.yaml)
     enabled: true
     mode: refine             # refine: learned plan + rule proposals, scored; the raw plan wins when best
+    # how the best proposal is chosen (README "Refinement choices"; the RefineConfig defaults are PDM-Closed's):
+    tie_preference: rules    # equal scores: centerline, then learned path, then the raw plan
+    tie_tolerance: 0.02      # scores within 0.02 of the best count as equal (then the smallest lateral offset):
+                             # stops +-1 m learned-path offsets from compounding into a drift off the road
+    scoring:
+      comfort:
+        history_s: 1.0       # [s] of the driven past in the comfort check: no jerk when switching proposals
   fallback_decel_mps2: 2.0   # [m/s^2] deceleration of the safe fallback trajectory
   smoothing_window: 3        # [steps] moving average of the finite-difference velocities / accelerations
   route_search_depth: 8      # [roadblock edges] route correction BFS limit (off-route start, gaps)
