@@ -7,7 +7,8 @@ pidimt:
   checkpoint_path: null      # path of a .pt checkpoint; null -> the shipped checkpoint in checkpoints/ (package-relative)
   device: auto               # auto (CUDA when present) | cpu | cuda | cuda:<i>
   solver_steps: 10           # DPM-Solver++ steps per plan
-  temperature: 0.5           # std multiplier of the initial latent (future frames)
+  temperature: 0.0           # std multiplier of the initial latent (future frames); 0 = deterministic plans,
+                             # better closed loop with the shipped checkpoint (README); 0.5 = Diffusion Planner
   use_phnn: null             # PHNN guidance: null -> as the checkpoint's model config (phnn.enabled); true | false
   seed: 0                    # base seed; simulation step i samples with seed + i (deterministic runs)
   mode: model                # model | refine_only
