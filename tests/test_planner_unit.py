@@ -123,14 +123,15 @@ def test_model_path_is_deterministic_per_seed(tmp_path, monkeypatch):
     init, inp, _ = planner_input()
     ckpt = random_checkpoint(tmp_path / "m.pt")
     runs = []
-    for seed in (3, 3, 4):
-        p = PiDiMTPlanner(checkpoint_path=ckpt, device="cpu", seed=seed, solver_steps=2)
+    for seed, temperature in ((3, 0.5), (3, 0.5), (4, 0.5), (3, 0.0), (4, 0.0)):
+        p = PiDiMTPlanner(checkpoint_path=ckpt, device="cpu", seed=seed, solver_steps=2, temperature=temperature)
         p.initialize(init)
         states = p.compute_trajectory(inp).get_sampled_trajectory()
         assert p.fallback_reasons == {}, p.fallback_reasons
         runs.append(np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in states]))
     np.testing.assert_array_equal(runs[0], runs[1])
-    assert not np.allclose(runs[0], runs[2])
+    assert not np.allclose(runs[0], runs[2])  # with noise the seed matters
+    np.testing.assert_array_equal(runs[3], runs[4])  # temperature 0 (the default): no noise, no seed dependence
     assert np.all(np.isfinite(runs[0])) and runs[0].shape == (81, 3)
 
 

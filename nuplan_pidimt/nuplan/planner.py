@@ -60,7 +60,7 @@ class PiDiMTPlannerConfig:
     checkpoint_path: Optional[str] = None  # None -> the shipped checkpoint (see resolve_checkpoint_path)
     device: str = "auto"  # auto (CUDA when present) | cpu | cuda | cuda:<i>
     solver_steps: int = 10  # DPM-Solver++ steps per plan
-    temperature: float = 0.5  # std multiplier of the initial latent
+    temperature: float = 0.0  # std multiplier of the initial latent (0: deterministic; Diffusion Planner: 0.5)
     use_phnn: Optional[bool] = None  # None -> on when the checkpoint's model has an enabled PHNN
     seed: int = 0  # base seed; step i uses seed + i
     mode: str = "model"  # model | refine_only (no network: the refinement's rule-based proposals only)
