@@ -268,8 +268,9 @@ def test_history_comfort_catches_an_acceleration_jump():
     proposal, hist = _braking_proposal_and_history(-3.0)
     assert is_comfortable(proposal, DT, D, cfg, history=hist)[0] == 1.0
     # the scorer passes its history through
+    past_accelerating = _braking_proposal_and_history(2.0)[1]
     s = ProposalScorer(Occupancy(forecast_agents(AgentsArray.empty(), 80, DT), []), AREA, LaneIndex(LANES),
-                       CENTERLINE, DIMS, DT, ScoringConfig(comfort=cfg), ego_history=_braking_proposal_and_history(2.0)[1])
+                       CENTERLINE, DIMS, DT, ScoringConfig(comfort=cfg), ego_history=past_accelerating)
     assert s.score(proposal).metrics["comfort"][0] == 0.0
 
 

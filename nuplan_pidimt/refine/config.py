@@ -212,7 +212,8 @@ class RefineConfig:
         _check(self.mode in REFINE_MODES, f"RefineConfig.mode must be one of {REFINE_MODES}, got {self.mode!r}")
         _check(self.tie_preference in TIE_PREFERENCES,
                f"RefineConfig.tie_preference must be one of {TIE_PREFERENCES}, got {self.tie_preference!r}")
-        _check(0.0 <= self.tie_tolerance < 1.0, f"RefineConfig.tie_tolerance must be in [0, 1), got {self.tie_tolerance}")
+        _check(0.0 <= self.tie_tolerance < 1.0,
+               f"RefineConfig.tie_tolerance must be in [0, 1), got {self.tie_tolerance}")
         _check(self.forecast in FORECAST_MODES,
                f"RefineConfig.forecast must be one of {FORECAST_MODES}, got {self.forecast!r}")
         _check(self.dt_s > 0, f"RefineConfig.dt_s must be > 0, got {self.dt_s}")
