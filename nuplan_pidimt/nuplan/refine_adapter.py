@@ -380,10 +380,8 @@ class DevkitRefiner:
         neighbour predictions by track token (ego frame)."""
         ego_state, observation = current_input.history.current_state
         route = list(raw.route_roadblock_ids)
-        history = None
-        steps = int(round(self.cfg.scoring.comfort.history_s / self.cfg.dt_s))
-        if steps > 0:
-            history = ego_history_array(list(current_input.history.ego_states), self.cfg.dt_s, steps)
+        steps = self.cfg.scoring.comfort.history_steps(self.cfg.dt_s)
+        history = ego_history_array(list(current_input.history.ego_states), self.cfg.dt_s, steps) if steps else None
         return self.refine_step(ego_state, observation, route, current_input.traffic_light_data, plan,
                                 predictions_ego_frame, history)
 

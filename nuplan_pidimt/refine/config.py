@@ -140,6 +140,10 @@ class ComfortConfig:
                self.derivative_window > self.poly_order,
                f"ComfortConfig windows must exceed poly_order={self.poly_order}")
 
+    def history_steps(self, dt_s: float) -> int:
+        """Rows of driven past (at ``dt_s`` spacing) the comfort check puts before each proposal."""
+        return int(round(self.history_s / dt_s))
+
 
 @dataclass(frozen=True)
 class ScoringConfig:

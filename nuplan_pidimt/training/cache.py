@@ -38,6 +38,7 @@ from nuplan_pidimt.training.shards import (
     MANIFEST_FORMAT,
     atomic_write_json,
     atomic_write_text,
+    evenly_spaced,
     read_shard,
     shard_name,
     write_shard,
@@ -207,11 +208,8 @@ def norm_stats_from_cache(cache_dir: Path, shard_files: Sequence[str], feature_c
     """:func:`~nuplan_pidimt.model.normalizer.compute_norm_stats` over (evenly spaced) shards of the cache."""
     from nuplan_pidimt.model.normalizer import compute_norm_stats
 
-    files = list(shard_files)
-    if max_shards is not None and len(files) > max_shards:
-        step = len(files) / float(max_shards)
-        files = [files[int(i * step)] for i in range(max_shards)]
-    return compute_norm_stats(read_shard(cache_dir / f, feature_cfg)["tensors"] for f in files)
+    return compute_norm_stats(read_shard(cache_dir / f, feature_cfg)["tensors"]
+                              for f in evenly_spaced(shard_files, max_shards))
 
 
 def cache_work_items(items: Sequence[WorkItem], cache_dir: str, sample_fn: SampleFn, feature_cfg: FeatureConfig,

@@ -227,6 +227,15 @@ class ShardDataset(Dataset):
         return state
 
 
+def evenly_spaced(items: Sequence[Any], max_n: Optional[int]) -> List[Any]:
+    """At most ``max_n`` of ``items``, evenly spaced (all of them when ``max_n`` is None or not smaller)."""
+    items = list(items)
+    if max_n is None or len(items) <= max_n:
+        return items
+    step = len(items) / float(max_n)
+    return [items[int(i * step)] for i in range(max_n)]
+
+
 def _feature_diff(a: FeatureConfig, b: FeatureConfig) -> Dict[str, Any]:
     """Fields where two feature configs differ: ``{name: (a's value, b's value)}``."""
     da, db = dataclasses.asdict(a), dataclasses.asdict(b)
@@ -303,7 +312,4 @@ def combined_norm_stats(datasets: Sequence[ShardDataset], max_shards: Optional[i
     refs = [(ds, i) for ds in datasets for i in range(len(ds.files))]
     if not refs:
         raise ValueError(f"no non-empty shards in caches {[str(ds.cache_dir) for ds in datasets]}")
-    if max_shards is not None and len(refs) > max_shards:
-        step = len(refs) / float(max_shards)
-        refs = [refs[int(i * step)] for i in range(max_shards)]
-    return compute_norm_stats(ds._shard(i) for ds, i in refs)
+    return compute_norm_stats(ds._shard(i) for ds, i in evenly_spaced(refs, max_shards))

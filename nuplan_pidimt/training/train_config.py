@@ -64,10 +64,6 @@ class DataConfig:
     def train_caches(self) -> List[str]:
         """``train_cache`` as a list of directories (one entry for a single cache)."""
         return [self.train_cache] if isinstance(self.train_cache, str) else list(self.train_cache)
-        if self.batch_size < 1:
-            raise ValueError(f"data.batch_size must be >= 1, got {self.batch_size}")
-        if self.num_workers < 0:
-            raise ValueError(f"data.num_workers must be >= 0, got {self.num_workers}")
 
 
 @dataclass(frozen=True)

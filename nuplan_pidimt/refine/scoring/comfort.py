@@ -88,9 +88,7 @@ def is_comfortable(states: np.ndarray, dt_s: float, rear_axle_to_center_m: float
         before now). Its last ``round(cfg.history_s / dt_s)`` rows are put before every proposal, so the smoothing
         windows see the junction between what the ego did and what the proposal does; bounds are checked from now on.
     """
-    h = 0
-    if history is not None and cfg.history_s > 0:
-        h = min(int(round(cfg.history_s / dt_s)), len(history))
+    h = 0 if history is None else min(cfg.history_steps(dt_s), len(history))
     if h > 0:
         past = np.broadcast_to(np.asarray(history, dtype=np.float64)[-h:], (states.shape[0], h, states.shape[2]))
         states = np.concatenate([past, states], axis=1)  # [N, h + T + 1, S]
