@@ -206,6 +206,11 @@ class ModelConfig:
     dropout: float = 0.0
     block_order: Tuple[str, ...] = ("mamba", "self_attn", "gated_mlp", "cross_attn", "moe")
     residual_scale_depth: bool = False  # scale deeper blocks' residual branches by 1/sqrt(layer index + 1)
+    # Training only: probability per sample that the scene encoder sees the ego without its kinematic state
+    # (past frames, current velocity, ego_current dynamics), PlanTF's "state dropout" against the copycat
+    # shortcut of imitation planners. Evaluation and the planner always see the full state; PHNN always reads
+    # the true history (its a_wavg and initial momentum are physics, not a learned shortcut).
+    ego_state_dropout: float = 0.0
     mamba: MambaConfig = field(default_factory=MambaConfig)
     moe: MoEConfig = field(default_factory=MoEConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
@@ -223,6 +228,8 @@ class ModelConfig:
         _check(not bad, f"ModelConfig.block_order has unknown sub-path(s) {bad}; known: {SUBPATH_KINDS}")
         _check("cross_attn" in self.block_order, "ModelConfig.block_order must contain 'cross_attn' "
                                                  "(the decoder's only view of the scene)")
+        _check(0.0 <= self.ego_state_dropout <= 1.0,
+               f"ModelConfig.ego_state_dropout must be in [0, 1], got {self.ego_state_dropout}")
 
     @property
     def uses_mamba(self) -> bool:

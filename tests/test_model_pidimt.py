@@ -277,3 +277,52 @@ def test_mamba_ablation_removes_exactly_the_mamba_subpaths():
     adaln_share = 3 * d * d + 3 * d  # rows of the single modulation head that serve this sub-path
     assert mamba == 7616
     assert full.num_parameters() - ablated.num_parameters() == 2 * (mamba + adaln_share)
+
+
+def test_ego_state_dropout_hides_the_ego_state_in_training_only():
+    """p = 1: the encoder ignores the ego's history, velocity and dynamics (but not the scene); eval: it reads
+    them; p = 0.5: every sample is encoded either exactly as with the full state or exactly as dropped."""
+    import dataclasses
+
+    model = _model(ego_state_dropout=1.0)
+    batch = _batch(model, b=16, fill=0.9)
+    batch["agents_past_mask"][:, 0, :] = True  # a fully observed ego history
+
+    def memory(m, b):
+        with torch.no_grad():
+            return m.encode(b).memory
+
+    def mutated(mutate):
+        b2 = {k: v.clone() for k, v in batch.items()}
+        mutate(b2)
+        return b2
+
+    ego_changes = [lambda b: b["agents_past"][:, 0, 0, AgentChannel.VX].add_(3.0),  # ego history frame 0
+                   lambda b: b["agents_past"][:, 0, -1, AgentChannel.VX].add_(3.0),  # ego current velocity
+                   lambda b: b["ego_current"][:, EgoChannel.AX].add_(2.0)]  # ego dynamics input
+    model.train()
+    dropped = memory(model, batch)
+    for mutate in ego_changes:
+        torch.testing.assert_close(memory(model, mutated(mutate)), dropped, rtol=0, atol=1e-6)
+    neighbour = memory(model, mutated(lambda b: b["agents_past"][:, 1, -1, AgentChannel.X].add_(5.0)))
+    assert float((neighbour - dropped).abs().max()) > 1e-4
+    model.eval()
+    full = memory(model, batch)
+    for mutate in ego_changes:
+        assert float((memory(model, mutated(mutate)) - full).abs().amax()) > 1e-4
+    assert float((full - dropped).abs().amax()) > 1e-4
+
+    half = PiDiMT(dataclasses.replace(model.cfg, ego_state_dropout=0.5))
+    half.load_state_dict(model.state_dict())
+    half.train()
+    torch.manual_seed(3)
+    mixed = memory(half, batch)
+    as_full = [bool(torch.allclose(mixed[i], full[i], atol=1e-6)) for i in range(16)]
+    as_dropped = [bool(torch.allclose(mixed[i], dropped[i], atol=1e-6)) for i in range(16)]
+    assert all(f != d for f, d in zip(as_full, as_dropped))  # each sample exactly one of the two
+    assert 0 < sum(as_dropped) < 16
+
+
+def test_ego_state_dropout_is_validated():
+    with pytest.raises(ValueError, match="ego_state_dropout"):
+        tiny_config(ego_state_dropout=1.5)

@@ -14,6 +14,12 @@ after it, and pooling is a masked mean, so a valid token's encoding depends only
 whose element is padded (agent invalid at the current frame, static / lane slot empty) is masked as attention
 key and its output is zeroed. The ego's own history is agent 0 (Diffusion Planner dropped it; PHNN needs it).
 
+Ego-state dropout (``ModelConfig.ego_state_dropout``, training only): for a random subset of the batch the ego
+token is built without the ego's kinematic state: its past frames are masked as unobserved, its current
+velocity channels are set to the normalised neutral value 0 and the ego-dynamics embedding is dropped. The
+current pose (the frame origin), size and type stay. The decoder must then read the plan from the scene, not
+only extrapolate the ego's own motion.
+
 Glossary: B batch, A = 1 + K agents, V past frames, S static objects, L lanes, R route lanes, P lane points,
 d width.
 """
@@ -183,6 +189,19 @@ class SceneEncoder(nn.Module):
         self.fusion = nn.ModuleList(FusionBlock(d, cfg.num_heads, cfg.mlp_ratio, cfg.dropout)
                                     for _ in range(cfg.encoder_depth))
         self.fusion_norm = nn.LayerNorm(d)
+        self.ego_state_dropout = cfg.ego_state_dropout
+
+    def _drop_ego_state(self, agents: Tensor, frame_mask: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
+        """Ego-state dropout (see the module docstring) on normalised agents [B, A, V, 11] and masks [B, A, V].
+
+        :returns: agents, frame_mask (copies where changed) and keep [B] (1.0 = ego state kept, 0.0 = dropped).
+        """
+        drop = torch.rand(agents.shape[0], device=agents.device) < self.ego_state_dropout  # [B]
+        agents, frame_mask = agents.clone(), frame_mask.clone()
+        frame_mask[:, 0, :-1] &= ~drop[:, None]  # ego past frames -> unobserved
+        vel = agents[:, 0, -1, AgentChannel.VX:AgentChannel.VY + 1]
+        agents[:, 0, -1, AgentChannel.VX:AgentChannel.VY + 1] = torch.where(drop[:, None], torch.zeros_like(vel), vel)
+        return agents, frame_mask, (~drop).to(agents.dtype)
 
     def forward(self, raw: Dict[str, Tensor], norm: Dict[str, Tensor]) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
         """:param raw: the physical batch (used only for lane directions). :param norm: normalised batch.
@@ -192,12 +211,17 @@ class SceneEncoder(nn.Module):
         """
         agents, frame_mask = norm["agents_past"], norm["agents_past_mask"]  # [B, A, V, 11], [B, A, V]
         b, a, v, _ = agents.shape
+        keep_ego_state = None
+        if self.training and self.ego_state_dropout > 0:
+            agents, frame_mask, keep_ego_state = self._drop_ego_state(agents, frame_mask)
         agent_valid = frame_mask[:, :, -1]  # [B, A] current-state validity
         # 1. agents: Mixer over the observed frames, type embedding of the current frame
         h_agent = self.agent_mixer(agents[..., AGENT_KINEMATIC].reshape(b * a, v, -1), frame_mask.reshape(b * a, v),
                                    element_mask=agent_valid.reshape(b * a)).view(b, a, -1)  # [B, A, d]
         h_agent = h_agent + self.agent_type_emb(agents[:, :, -1, AGENT_TYPE])
         ego_dyn = self.ego_dynamics(norm["ego_current"][:, EGO_DYNAMICS])  # [B, d] real ego dynamics input
+        if keep_ego_state is not None:
+            ego_dyn = ego_dyn * keep_ego_state[:, None]
         h_agent = torch.cat([h_agent[:, :1] + ego_dyn[:, None], h_agent[:, 1:]], dim=1)
         h_agent = h_agent + self.pos_emb(_pos_semantic(agents[:, :, -1, 0:4], MODALITY_AGENT))
         # 2. static objects
