@@ -177,6 +177,13 @@ class PHNNConfig:
     learned_hamiltonian: bool = False  # replace H = p^2/2m by a learned H_theta(q, p) (gradients by autograd)
     accel_loss_weight: float = 1.0  # weight of the a_est loss against the future ground-truth acceleration
     recon_loss_weight: float = 1.0  # weight of the refined segment's reconstruction loss
+    # Let the PHNN losses' gradients reach the backbone through the plan's path (the positions the refined arc
+    # lengths are placed on). Off by default: with it on, the reconstruction term rewards a straight first path
+    # segment and the backbone learned to put its first future frame near the 1 s position (measured: ego error
+    # at 0.1 s 5.2 m against 0.6 m at 0.2 s, and plans that fold back where the PHNN walks past that frame; see
+    # checkpoints/README.md). Off, the PHNN terms train the acceleration estimate and, through the scene
+    # embedding, the encoder; the backbone's path is trained by the diffusion loss alone.
+    path_gradient: bool = False
     # Frames after the refined segment: "translate" (rigid shift by the position offset at S), "shift" (slide
     # along the plan's own path by the arc-length offset) or "keep" (unchanged; may jump at S). "translate" is
     # the default because "shift" follows the arc length of a noisy early plan and moved 56 % of the shipped

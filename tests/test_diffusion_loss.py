@@ -170,3 +170,24 @@ def test_real_network_progress_moe_logs_and_phnn_gradients() -> None:
     # without PHNN the PHNN terms are absent
     _, logs_off = diffusion_loss(model, batch, progress=0.7, use_phnn=False)
     assert "phnn_accel" not in logs_off
+
+
+@pytest.mark.parametrize("path_gradient", [False, True])
+def test_phnn_losses_reach_the_backbone_path_only_when_asked(path_gradient: bool) -> None:
+    """The PHNN terms' gradient w.r.t. the backbone's data prediction is exactly zero with the detached path (the
+    default), nonzero with ``path_gradient``; the acceleration MLP is trained either way."""
+    from nuplan_pidimt.diffusion.loss import phnn_losses
+
+    torch.manual_seed(0)
+    cfg = tiny_cfg(phnn=True)
+    cfg = dataclasses.replace(cfg, phnn=dataclasses.replace(cfg.phnn, path_gradient=path_gradient))
+    model = PiDiMT(cfg)
+    batch = make_batch(4)
+    x0, _ = build_target_state(model, batch)
+    x0_pred = (x0 + 0.05 * torch.randn(x0.shape, generator=torch.Generator().manual_seed(1))).requires_grad_(True)
+    ctx = model.encode(batch)
+    total, _ = phnn_losses(model, batch, x0_pred, ctx.pooled)
+    total.backward()
+    assert float(model.phnn.accel_mlp[0].weight.grad.abs().sum()) > 0
+    path_grad = 0.0 if x0_pred.grad is None else float(x0_pred.grad.abs().sum())
+    assert (path_grad > 0) == path_gradient

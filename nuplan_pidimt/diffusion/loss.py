@@ -16,7 +16,9 @@ Per batch (paper Sec. IV-C; Diffusion Planner's layout, REFERENCE.md Sec. 1):
    ``accel_loss_weight * (a_est - a_gt)^2`` (a_gt from :func:`~nuplan_pidimt.physics.phnn.future_accel_target`)
    (a_gt clipped to the PHNN's ``max_accel_mps2``) plus ``recon_loss_weight *`` the normalised squared error of
    the refined first S future frames against the
-   ground truth. Gradients flow end to end (through the plan's path into the backbone). With ``eps`` the data
+   ground truth. Gradients reach a_est's MLP and, through the scene embedding, the encoder; they reach the
+   backbone through the plan's path only with ``PHNNConfig.path_gradient`` (off by default: the path is
+   detached, see the config's comment for what the gradient did to the first frame). With ``eps`` the data
    prediction ``(x_t - sigma eps)/alpha`` explodes at large t, so the reconstruction term is weighted per sample
    by alpha_t^2 there.
 
@@ -90,6 +92,8 @@ def phnn_losses(model: nn.Module, batch: Mapping[str, Tensor], x0_pred: Tensor, 
     pcfg = phnn.cfg
     s_steps = phnn.num_steps
     plan = model.normalizer.denormalize_state(x0_pred[:, 0])  # [B, 1 + T, 4] physical ego plan
+    if not pcfg.path_gradient:
+        plan = plan.detach()  # the path is the backbone's, trained by the diffusion loss alone
     out = phnn(plan, batch, pooled)
     ego_fut = batch["agents_future"][:, 0]  # [B, T, 3]
     ego_mask = batch["agents_future_mask"][:, 0]  # [B, T]
