@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from nuplan_pidimt.checkpoint import CheckpointError, load_checkpoint_with_state
+from nuplan_pidimt.checkpoint import CheckpointError, load_checkpoint, load_checkpoint_with_state
 from nuplan_pidimt.config import get_preset
 from nuplan_pidimt.diffusion.loss import diffusion_loss
 from nuplan_pidimt.training.ema import EMA
@@ -214,3 +214,13 @@ def test_evaluate_reports_guided_raw_and_reference_errors(caches: Path, tmp_path
     # the structured scenes drive arcs at constant speed: holding vx beats standing still
     assert res["ade_m_const_vel"] < res["ade_m_stand_still"]
     assert {"ade_m_guided", "fde_m_guided", "ade_m_raw", "fde_m_raw", "loss"} <= set(res)
+    # per-horizon errors: hand-computed for standing still at the first frame; horizons past the plan are absent
+    dt = load_checkpoint(tmp_path / "checkpoints" / "last.pt").model_cfg.features.future_dt_s
+    assert res["err_m_stand_still_0.1s"] == pytest.approx(float(gt[:, 0].norm(dim=-1).mean()), rel=1e-5)
+    for h in (1.0, 3.0, 5.0):
+        k = int(round(h / dt)) - 1
+        key = f"err_m_stand_still_{h:g}s"
+        if k < gt.shape[1]:
+            assert res[key] == pytest.approx(float(gt[:, k].norm(dim=-1).mean()), rel=1e-5)
+        else:
+            assert key not in res

@@ -1,6 +1,7 @@
 """Open-loop evaluation of a checkpoint on a feature cache: ``python -m nuplan_pidimt.training.evaluate``.
 
-Prints (JSON) the diffusion loss and the ego ADE / FDE [m] of plans sampled with
+Prints (JSON) the diffusion loss, the ego ADE / FDE [m] and the mean ego error at fixed horizons
+(``err_m_<predictor>_<t>s``: 0.1 s, the first future frame, then 1, 3 and 5 s) of plans sampled with
 :func:`~nuplan_pidimt.inference.sample_plans` over the whole cache, with PHNN guidance as configured in the
 checkpoint (what the planner does by default) and without it (the raw diffusion plans), plus two reference
 predictors that need no model: constant velocity (ego vx held) and standing still.
@@ -17,6 +18,9 @@ from typing import Any, Dict, List, Optional
 import torch
 
 from nuplan_pidimt.schema import EgoChannel
+
+
+HORIZONS_S = (0.1, 1.0, 3.0, 5.0)  # [s] horizons of the per-horizon ego errors
 
 
 def evaluate(checkpoint: str, cache_dir: str, batch_size: int = 32, steps: int = 10,
@@ -37,6 +41,10 @@ def evaluate(checkpoint: str, cache_dir: str, batch_size: int = 32, steps: int =
     gen = torch.Generator().manual_seed(seed)
     names = ("guided", "raw", "const_vel", "stand_still")
     sums = {k: torch.zeros(4, dtype=torch.float64) for k in names}
+    f = ckpt.model_cfg.features
+    horizons_s = [h for h in HORIZONS_S if round(h / f.future_dt_s) <= f.future_steps]
+    h_idx = [int(round(h / f.future_dt_s)) - 1 for h in horizons_s]  # frame index of each horizon
+    h_sums = {k: torch.zeros(len(h_idx), 2, dtype=torch.float64) for k in names}  # error sum, count
     loss_sum, n = 0.0, 0
     dt = ckpt.model_cfg.features.future_dt_s
     with torch.no_grad():
@@ -56,6 +64,9 @@ def evaluate(checkpoint: str, cache_dir: str, batch_size: int = 32, steps: int =
                      "stand_still": torch.zeros_like(gt)}
             for k, p in preds.items():
                 sums[k] += torch.tensor([float(x) for x in ade_fde(p, gt, mask)], dtype=torch.float64)
+                err = (p[:, h_idx, 0:2] - gt[:, h_idx, 0:2]).norm(dim=-1)  # [B, H]
+                m = mask[:, h_idx].to(err.dtype)
+                h_sums[k] += torch.stack([(err * m).sum(0), m.sum(0)], dim=-1).to(torch.float64)
     out: Dict[str, Any] = {"checkpoint": checkpoint, "cache": cache_dir, "samples": n, "use_ema": use_ema,
                            "steps": steps, "temperature": temperature, "loss": loss_sum / max(n, 1),
                            "phnn_enabled": ckpt.model_cfg.phnn.enabled,
@@ -64,6 +75,8 @@ def evaluate(checkpoint: str, cache_dir: str, batch_size: int = 32, steps: int =
         a_sum, a_n, f_sum, f_n = s.tolist()
         out[f"ade_m_{k}"] = a_sum / max(a_n, 1.0)
         out[f"fde_m_{k}"] = f_sum / max(f_n, 1.0)
+        for h, (e_sum, e_n) in zip(horizons_s, h_sums[k].tolist()):
+            out[f"err_m_{k}_{h:g}s"] = e_sum / max(e_n, 1.0)
     return out
 
 
