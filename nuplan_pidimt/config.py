@@ -19,7 +19,7 @@ from __future__ import annotations
 import dataclasses
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Dict, Mapping, Tuple
+from typing import Any, Dict, Mapping, Optional, Tuple
 
 # Sub-path kinds a DiMT block can contain, in the order given by ModelConfig.block_order.
 SUBPATH_KINDS = ("mamba", "self_attn", "gated_mlp", "cross_attn", "moe", "mlp")
@@ -184,6 +184,11 @@ class PHNNConfig:
     # checkpoints/README.md). Off, the PHNN terms train the acceleration estimate and, through the scene
     # embedding, the encoder; the backbone's path is trained by the diffusion loss alone.
     path_gradient: bool = False
+    # Kinematic projection of the path the refined frames are placed on [m]: a car leaves its current pose
+    # tangent to its heading and turns no tighter than this radius R, so on the path's initial part (the frames
+    # before the first one at x >= R, ego frame) x is made non-decreasing and |y| is clamped to the circle bound
+    # R - sqrt(R^2 - x^2). None: the backbone's path as it is (its first frames carry its position noise).
+    path_min_turn_radius_m: Optional[float] = None
     # Frames after the refined segment: "translate" (rigid shift by the position offset at S), "shift" (slide
     # along the plan's own path by the arc-length offset) or "keep" (unchanged; may jump at S). "translate" is
     # the default because "shift" follows the arc length of a noisy early plan and moved 56 % of the shipped
@@ -195,6 +200,8 @@ class PHNNConfig:
         _check(self.num_steps >= 1, f"PHNNConfig.num_steps must be >= 1, got {self.num_steps}")
         _check(self.step_dt_s > 0, f"PHNNConfig.step_dt_s must be > 0, got {self.step_dt_s}")
         _check(self.awavg_window_s > 0, f"PHNNConfig.awavg_window_s must be > 0, got {self.awavg_window_s}")
+        _check(self.path_min_turn_radius_m is None or self.path_min_turn_radius_m > 0,
+               f"PHNNConfig.path_min_turn_radius_m must be > 0 or None, got {self.path_min_turn_radius_m}")
         _check(self.remainder in ("translate", "shift", "keep"),
                f"PHNNConfig.remainder must be translate|shift|keep, got {self.remainder!r}")
 

@@ -262,3 +262,40 @@ def test_remainder_modes() -> None:
     assert torch.allclose(outs["translate"][6:, 2:], plan[0, 6:, 2:])
     with pytest.raises(ValueError, match="remainder"):
         make_phnn(remainder="blend")
+
+
+def test_kinematic_path_projection_hand_computed() -> None:
+    from nuplan_pidimt.physics.phnn import kinematic_path
+
+    r = 5.0
+    xy = torch.tensor([[[0.0, 0.0], [1.0, 0.3], [0.5, -0.05], [2.0, -2.0], [6.0, 3.0], [4.0, 4.0]]])
+    out = kinematic_path(xy, r)[0]
+    b1 = r - math.sqrt(r * r - 1.0)  # 0.1010 m: the circle bound at x = 1 m
+    b2 = r - math.sqrt(r * r - 4.0)  # 0.4174 m at x = 2 m
+    assert torch.allclose(out[0], torch.zeros(2))
+    assert torch.allclose(out[1], torch.tensor([1.0, b1]))  # lateral noise clamped
+    assert torch.allclose(out[2], torch.tensor([1.0, -0.05]))  # backward step removed, y within its bound
+    assert torch.allclose(out[3], torch.tensor([2.0, -b2]))
+    assert torch.equal(out[4:], xy[0, 4:])  # from the first point at x >= R on: unchanged (a U-turn may follow)
+    straight = torch.stack([torch.arange(6.0), torch.zeros(6)], dim=-1)[None]
+    assert torch.equal(kinematic_path(straight, r), straight)  # a feasible path is left as it is
+
+
+def test_phnn_places_frames_on_the_kinematic_path_when_configured() -> None:
+    # a plan whose first frame carries 0.5 m of lateral noise: the raw path sends the refined frames sideways
+    t = torch.arange(FEAT.future_steps + 1, dtype=torch.float32)
+    plan = torch.stack([t * 0.6, torch.zeros_like(t), torch.ones_like(t), torch.zeros_like(t)], -1)[None].clone()
+    plan[0, 1, 1] = 0.5
+    batch, pooled, a = make_batch(1, [6.0]), torch.zeros(1, D), torch.tensor([0.0])
+    torch.manual_seed(0)
+    cfg = PHNNConfig(mass_kg=2.0, num_steps=5, hidden_dim=16, path_min_turn_radius_m=5.0)
+    proj = PortHamiltonianGuidance(cfg, FEAT, D)
+    with torch.no_grad():
+        raw_out = make_phnn(num_steps=5)(plan, batch, pooled, a_est=a).trajectory[0]
+        proj_out = proj(plan, batch, pooled, a_est=a).trajectory[0]
+    assert float(raw_out[1, 1]) == pytest.approx(0.6 * 0.5 / math.sqrt(0.61), abs=1e-5)  # 0.6 m towards (0.6, 0.5)
+    bound = 5.0 - math.sqrt(25.0 - 0.36)
+    assert float(proj_out[1, 1]) == pytest.approx(bound, abs=1e-4)  # the first frame at the circle bound
+    assert float(proj_out[1, 0]) == pytest.approx(math.sqrt(0.36 - bound ** 2), abs=1e-4)  # 0.6 m along the path
+    with pytest.raises(ValueError, match="path_min_turn_radius_m"):
+        PHNNConfig(path_min_turn_radius_m=0.0)

@@ -43,6 +43,9 @@ Choices where the paper is ambiguous (documented here, alternatives reachable by
   backbone produced them (the paper's literal "only the segment is re-injected"; may jump at S).
 * **Headings** of refined frames are the plan's own (cos, sin) interpolated at the new arc length, i.e. the path
   direction there; consistent with the refined positions, which lie on the same path.
+* **Kinematic path** (``PHNNConfig.path_min_turn_radius_m``, off by default): the refined frames can be placed
+  on the plan's path projected onto what a forward-driving car with a minimum turning radius can follow from
+  its current pose (:func:`kinematic_path`), instead of the raw path with its first frames' position noise.
 * q/p masks (paper: "currently all ones") multiply the q and p increments per step; buffers of ones.
 
 Learned Hamiltonian (``PHNNConfig.learned_hamiltonian``): ``H = p^2/2m + H_theta(q, p)``, H_theta a small MLP whose
@@ -125,6 +128,24 @@ def interpolate_path(xy: Tensor, cs: Tensor, s: Tensor) -> Tuple[Tensor, Tensor]
     h0 = torch.gather(heading, 1, gather2)
     h1 = torch.gather(heading, 1, gather2 + 1)
     return points, _unit((1.0 - f) * h0 + f * h1)
+
+
+def kinematic_path(xy: Tensor, min_turn_radius_m: float) -> Tensor:
+    """Project the initial part of ego-frame paths onto what a forward-driving car can follow.
+
+    :param xy: [B, K, 2] path points in the current ego frame (point 0 = the origin, heading +x).
+    :param min_turn_radius_m: R [m]. On the prefix before the first point with x >= R, x becomes its running
+        maximum (clamped at >= 0: no backward steps) and |y| is clamped to R - sqrt(R^2 - x^2), the lateral offset
+        of a circle of radius R tangent to the heading at the origin. Points from there on are unchanged.
+    :returns: [B, K, 2] projected points.
+    """
+    r = float(min_turn_radius_m)
+    x, y = xy[..., 0], xy[..., 1]  # [B, K]
+    reached = torch.cummax((x >= r).to(torch.int64), dim=-1).values.bool()  # at or after the first x >= R
+    x_fwd = torch.cummax(x.clamp_min(0.0), dim=-1).values.clamp_max(r)
+    bound = r - torch.sqrt((r * r - x_fwd * x_fwd).clamp_min(0.0))
+    y_fwd = torch.maximum(torch.minimum(y, bound), -bound)
+    return torch.where(reached.unsqueeze(-1), xy, torch.stack([x_fwd, y_fwd], dim=-1))
 
 
 def longitudinal_speed_history(agents_past: Tensor) -> Tensor:
@@ -357,14 +378,16 @@ class PortHamiltonianGuidance(nn.Module):
         """
         s_steps = self.num_steps
         xy, cs = plan[..., 0:2], plan[..., 2:4]
-        c, _ = path_arclength(xy)  # [B, 1 + T]
+        radius = self.cfg.path_min_turn_radius_m
+        path = xy if radius is None else kinematic_path(xy, radius)  # where the refined frames are placed
+        c, _ = path_arclength(path)  # [B, 1 + T]
         if self.remainder == "shift":
             offset = q[:, -1:] - c[:, s_steps:s_steps + 1]  # [B, 1]
             targets = torch.cat([q[:, 1:], c[:, s_steps + 1:] + offset], dim=1)  # [B, T]
-            pts, hdg = interpolate_path(xy, cs, targets)
+            pts, hdg = interpolate_path(path, cs, targets)
             future = torch.cat([pts, hdg], dim=-1)  # [B, T, 4]
         else:
-            pts, hdg = interpolate_path(xy, cs, q[:, 1:])  # [B, S, 2] each
+            pts, hdg = interpolate_path(path, cs, q[:, 1:])  # [B, S, 2] each
             rest = plan[:, s_steps + 1:]  # [B, T - S, 4]
             if self.remainder == "translate":
                 delta = pts[:, -1:] - xy[:, s_steps:s_steps + 1]  # [B, 1, 2] position offset at S
@@ -405,5 +428,5 @@ class PortHamiltonianGuidance(nn.Module):
                 f"{self.hamiltonian_net is not None}, gradient={self.gradient}")
 
 
-__all__ = ["PortHamiltonianGuidance", "PHNNOutput", "window_mean_accel", "future_accel_target",
+__all__ = ["PortHamiltonianGuidance", "kinematic_path", "PHNNOutput", "window_mean_accel", "future_accel_target",
            "interpolate_path", "path_arclength", "longitudinal_speed_history"]
