@@ -3,6 +3,7 @@ model path, and the planner report. A randomly initialised `small` checkpoint st
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -147,3 +148,39 @@ def test_planner_config_defaults_match_yaml():
     default = PiDiMTPlannerConfig()
     for k, v in fields.items():
         assert getattr(default, k) == v, k
+
+
+def test_checkpoint_path_resolution(tmp_path, monkeypatch) -> None:
+    """null -> the default shipped file even with several shipped; a bare shipped name -> that file; a path or an
+    unknown bare name -> itself (the loader then names the missing file)."""
+    from nuplan_pidimt.nuplan import planner as planner_mod
+
+    shipped = tmp_path / "pkg" / "checkpoints"
+    shipped.mkdir(parents=True)
+    for name in ("pidimt_small_synth.pt", "pidimt_small_synth_stage2.pt"):
+        (shipped / name).write_bytes(b"x")
+    monkeypatch.setattr(planner_mod, "shipped_checkpoint_dirs", lambda: [shipped, tmp_path / "root" / "checkpoints"])
+    monkeypatch.chdir(tmp_path)
+    resolve = planner_mod.resolve_checkpoint_path
+    assert resolve(None) == shipped / "pidimt_small_synth.pt"
+    assert resolve("pidimt_small_synth_stage2.pt") == shipped / "pidimt_small_synth_stage2.pt"
+    assert resolve("sub/pidimt_small_synth_stage2.pt") == Path("sub/pidimt_small_synth_stage2.pt")
+    assert resolve("unknown.pt") == Path("unknown.pt")
+    (tmp_path / "local.pt").write_bytes(b"x")
+    assert resolve("local.pt") == Path("local.pt")  # a file in the working directory wins
+    (shipped / "pidimt_small_synth.pt").unlink()
+    (shipped / "other.pt").write_bytes(b"x")
+    with pytest.raises(FileNotFoundError, match="several checkpoints"):
+        resolve(None)
+
+
+def test_shipped_planner_yamls_name_existing_checkpoints() -> None:
+    import yaml
+
+    from nuplan_pidimt.nuplan.planner import resolve_checkpoint_path
+
+    cfg_dir = Path(__file__).resolve().parents[1] / "config" / "planner"
+    for yml in sorted(cfg_dir.glob("*.yaml")):
+        for name, planner_cfg in yaml.safe_load(yml.read_text()).items():
+            if "checkpoint_path" in planner_cfg and planner_cfg.get("mode", "model") == "model":
+                assert resolve_checkpoint_path(planner_cfg["checkpoint_path"]).is_file(), (yml.name, name)

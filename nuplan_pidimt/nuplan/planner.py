@@ -46,7 +46,7 @@ logger = logging.getLogger(__name__)
 
 MODES = ("model", "refine_only")
 CHECKPOINT_DIRS = ("checkpoints",)  # searched package-relative, then at the repository root
-DEFAULT_CHECKPOINT_NAMES = ("pidimt.pt", "default.pt")
+DEFAULT_CHECKPOINT_NAMES = ("pidimt.pt", "default.pt", "pidimt_small_synth.pt")  # first present wins
 
 
 class PlannerFallback(Exception):
@@ -117,31 +117,46 @@ def resolve_device(device: str) -> torch.device:
     return torch.device(device)
 
 
+def shipped_checkpoint_dirs() -> List[Path]:
+    """The folders holding shipped checkpoints: ``checkpoints/`` inside the package, then at the repository root."""
+    pkg = Path(__file__).resolve().parents[1]
+    return [base / sub for base in (pkg, pkg.parent) for sub in CHECKPOINT_DIRS]
+
+
 def resolve_checkpoint_path(path: Optional[str]) -> Path:
-    """An explicit path (``~`` expanded), or the shipped checkpoint: ``checkpoints/`` inside the package, then at
-    the repository root; ``pidimt.pt`` / ``default.pt`` win, else the only ``*.pt`` there.
+    """The checkpoint file a planner loads.
+
+    * ``None`` / empty: the default shipped checkpoint: in :func:`shipped_checkpoint_dirs`, the first of
+      ``DEFAULT_CHECKPOINT_NAMES`` present, else the only ``*.pt`` there;
+    * a bare file name that is not a file in the working directory (``pidimt_small_synth_stage2.pt``): that
+      shipped checkpoint;
+    * anything else: the path itself (``~`` expanded); a missing file is reported by the loader.
 
     :raises FileNotFoundError: naming the folders searched and what they hold.
     """
+    dirs = shipped_checkpoint_dirs()
     if path:
-        return Path(path).expanduser()
-    pkg = Path(__file__).resolve().parents[1]
+        p = Path(path).expanduser()
+        if p.is_file() or p.parent != Path("."):
+            return p
+        for d in dirs:
+            if (d / p.name).is_file():
+                return d / p.name
+        return p
     searched = []
-    for base in (pkg, pkg.parent):
-        for sub in CHECKPOINT_DIRS:
-            d = base / sub
-            searched.append(str(d))
-            if not d.is_dir():
-                continue
-            for name in DEFAULT_CHECKPOINT_NAMES:
-                if (d / name).is_file():
-                    return d / name
-            found = sorted(d.glob("*.pt"))
-            if len(found) == 1:
-                return found[0]
-            if found:
-                raise FileNotFoundError(f"several checkpoints in {d} ({[f.name for f in found]}); set "
-                                        f"planner.pidimt.checkpoint_path")
+    for d in dirs:
+        searched.append(str(d))
+        if not d.is_dir():
+            continue
+        for name in DEFAULT_CHECKPOINT_NAMES:
+            if (d / name).is_file():
+                return d / name
+        found = sorted(d.glob("*.pt"))
+        if len(found) == 1:
+            return found[0]
+        if found:
+            raise FileNotFoundError(f"several checkpoints in {d} ({[f.name for f in found]}) and none of "
+                                    f"{list(DEFAULT_CHECKPOINT_NAMES)}; set planner.pidimt.checkpoint_path")
     raise FileNotFoundError(f"no shipped checkpoint found (searched {searched}); set planner.pidimt.checkpoint_path")
 
 

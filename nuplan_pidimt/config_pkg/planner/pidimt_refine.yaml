@@ -4,7 +4,9 @@
 pidimt_refine:
   _target_: nuplan_pidimt.nuplan.planner.PiDiMTPlanner
   _convert_: 'all'
-  checkpoint_path: null      # path of a .pt checkpoint; null -> the shipped checkpoint in checkpoints/ (package-relative)
+  checkpoint_path: pidimt_small_synth_stage2.pt  # a bare file name = a shipped checkpoint (checkpoints/), else
+                             # a path. The refinement was chosen and measured with this stage-2 network: with
+                             # the stage-3 one (planner=pidimt's) it scores lower (README "Results")
   device: auto               # auto (CUDA when present) | cpu | cuda | cuda:<i>
   solver_steps: 10           # DPM-Solver++ steps per plan
   temperature: 0.5           # std multiplier of the initial latent (future frames)
