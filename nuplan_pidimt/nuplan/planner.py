@@ -143,9 +143,7 @@ def resolve_checkpoint_path(path: Optional[str]) -> Path:
             if (d / p.name).is_file():
                 return d / p.name
         return p
-    searched = []
     for d in dirs:
-        searched.append(str(d))
         if not d.is_dir():
             continue
         for name in DEFAULT_CHECKPOINT_NAMES:
@@ -157,7 +155,8 @@ def resolve_checkpoint_path(path: Optional[str]) -> Path:
         if found:
             raise FileNotFoundError(f"several checkpoints in {d} ({[f.name for f in found]}) and none of "
                                     f"{list(DEFAULT_CHECKPOINT_NAMES)}; set planner.pidimt.checkpoint_path")
-    raise FileNotFoundError(f"no shipped checkpoint found (searched {searched}); set planner.pidimt.checkpoint_path")
+    raise FileNotFoundError(f"no shipped checkpoint found (searched {[str(d) for d in dirs]}); set "
+                            f"planner.pidimt.checkpoint_path")
 
 
 class PiDiMTPlanner(AbstractPlanner):

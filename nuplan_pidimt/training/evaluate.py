@@ -41,12 +41,12 @@ def evaluate(checkpoint: str, cache_dir: str, batch_size: int = 32, steps: int =
     gen = torch.Generator().manual_seed(seed)
     names = ("guided", "raw", "const_vel", "stand_still")
     sums = {k: torch.zeros(4, dtype=torch.float64) for k in names}
-    f = ckpt.model_cfg.features
-    horizons_s = [h for h in HORIZONS_S if round(h / f.future_dt_s) <= f.future_steps]
-    h_idx = [int(round(h / f.future_dt_s)) - 1 for h in horizons_s]  # frame index of each horizon
+    dt = ckpt.model_cfg.features.future_dt_s
+    horizons = [(h, int(round(h / dt)) - 1) for h in HORIZONS_S]  # (horizon [s], its future frame index)
+    horizons = [(h, i) for h, i in horizons if i < ckpt.model_cfg.features.future_steps]
+    h_idx = [i for _, i in horizons]
     h_sums = {k: torch.zeros(len(h_idx), 2, dtype=torch.float64) for k in names}  # error sum, count
     loss_sum, n = 0.0, 0
-    dt = ckpt.model_cfg.features.future_dt_s
     with torch.no_grad():
         for i, batch in enumerate(loader):
             if max_batches is not None and i >= max_batches:
@@ -75,7 +75,7 @@ def evaluate(checkpoint: str, cache_dir: str, batch_size: int = 32, steps: int =
         a_sum, a_n, f_sum, f_n = s.tolist()
         out[f"ade_m_{k}"] = a_sum / max(a_n, 1.0)
         out[f"fde_m_{k}"] = f_sum / max(f_n, 1.0)
-        for h, (e_sum, e_n) in zip(horizons_s, h_sums[k].tolist()):
+        for (h, _), (e_sum, e_n) in zip(horizons, h_sums[k].tolist()):
             out[f"err_m_{k}_{h:g}s"] = e_sum / max(e_n, 1.0)
     return out
 
