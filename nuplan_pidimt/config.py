@@ -165,6 +165,38 @@ class SamplerConfig:
 
 
 @dataclass(frozen=True)
+class CollisionGuidanceConfig:
+    """Collision-avoidance constraint on the sampled ego plan (:mod:`nuplan_pidimt.physics.collision`).
+
+    A run-time sampler option, not part of the network: the checkpoint does not carry it. Every obstacle is a row
+    of circles (the ego box and each agent / static box), and a plan frame in conflict with an obstacle ahead of
+    it is delayed along the plan's own path by the exact distance that clears it; the delays are spread back to
+    the current time as a constant-deceleration profile and carried forward, so the path is kept and only the
+    timing changes (never faster than the network's plan, never backwards).
+    """
+
+    enabled: bool = False
+    margin_m: float = 0.5  # [m] clearance added to the sum of the two circles' radii
+    horizon_s: float = 5.0  # [s] plan frames up to this time are checked
+    in_solver: bool = True  # apply to every data prediction of the solver (the network denoises the delayed plan)
+    after_phnn: bool = True  # apply once more to the final plan (PHNN re-times the first S frames)
+    iterations: int = 2  # projection passes per application (a delay on a curve moves the circles)
+    circles_per_box: int = 3  # circles along each box's length
+    ego_rear_axle_to_center_m: float = 1.461  # [m] plan poses are the rear axle; nuPlan's Pacifica
+    constant_velocity_others: bool = True  # agents beyond the decoded ones move at their current velocity
+    static_objects: bool = True  # static objects are obstacles too
+
+    def __post_init__(self) -> None:
+        _check(self.margin_m >= 0, f"CollisionGuidanceConfig.margin_m must be >= 0, got {self.margin_m}")
+        _check(self.horizon_s > 0, f"CollisionGuidanceConfig.horizon_s must be > 0, got {self.horizon_s}")
+        _check(self.iterations >= 1, f"CollisionGuidanceConfig.iterations must be >= 1, got {self.iterations}")
+        _check(self.circles_per_box >= 1,
+               f"CollisionGuidanceConfig.circles_per_box must be >= 1, got {self.circles_per_box}")
+        _check(self.ego_rear_axle_to_center_m >= 0, "CollisionGuidanceConfig.ego_rear_axle_to_center_m must be "
+                                                    f">= 0, got {self.ego_rear_axle_to_center_m}")
+
+
+@dataclass(frozen=True)
 class PHNNConfig:
     """Port-Hamiltonian guidance (paper Sec. IV-B, Eqs. 2-6)."""
 

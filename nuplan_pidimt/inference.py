@@ -9,6 +9,9 @@
    writes the current state back into frame 0 after every step;
 4. denormalise to physical units;
 5. PHNN guidance of the ego plan (when the model has one and ``use_phnn`` is not False);
+   with a ``collision`` constraint (:class:`~nuplan_pidimt.physics.collision.CollisionGuidance`), the ego row of
+   every data prediction in step 3 (``in_solver``) and the final plan after step 5 (``after_phnn``) are delayed
+   along their own path until they clear the predicted neighbours and static objects;
 6. headings from (cos, sin) by atan2; invalid agents' rows are zeroed (padding is zero *and* masked).
 
 Gradients: the whole call runs under ``torch.no_grad()``; the PHNN switches gradients on itself where it needs
@@ -25,6 +28,7 @@ from torch import Tensor, nn
 
 from nuplan_pidimt.diffusion.sde import VPSDE
 from nuplan_pidimt.diffusion.solver import DPMSolverPP
+from nuplan_pidimt.physics.collision import CollisionGuidance
 
 
 @dataclass
@@ -36,6 +40,7 @@ class PlanOutput:
     raw_trajectories: Tensor  # [B, N, T, 3] before PHNN guidance
     a_est: Optional[Tensor]  # [B] PHNN acceleration estimate [m/s^2] (None without PHNN)
     agent_valid: Tensor  # [B, N] bool current-state validity (invalid rows are zero)
+    collision_delay: Optional[Tensor] = None  # [B, T] delay [m] the final collision pass put on the ego plan
 
 
 def _to_pose(state: Tensor) -> Tensor:
@@ -46,7 +51,7 @@ def _to_pose(state: Tensor) -> Tensor:
 def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[int] = None,
                  temperature: Optional[float] = None, generator: Optional[torch.Generator] = None,
                  use_phnn: Optional[bool] = None, order: Optional[int] = None,
-                 denoise_to_zero: bool = True) -> PlanOutput:
+                 denoise_to_zero: bool = True, collision: Optional[CollisionGuidance] = None) -> PlanOutput:
     """Sample one plan per scene (see the module docstring).
 
     :param model: a PiDiMT (``cfg``, ``normalizer``, ``phnn``, ``encode``, ``denoise``); put it in eval mode.
@@ -57,6 +62,7 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
     :param use_phnn: apply PHNN guidance (default: when the model has an enabled PHNN).
     :param order: DPM-Solver++ order (default ``cfg.sampler.order``).
     :param denoise_to_zero: return the data prediction at t_min (one extra network call).
+    :param collision: collision constraint on the ego plan (None: off); its config says where it applies.
     """
     cfg = model.cfg
     steps = cfg.sampler.steps if steps is None else int(steps)
@@ -92,10 +98,18 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
         def clamp_current(x: Tensor) -> Tensor:  # initial_state_constraint: frame 0 := current state
             return torch.cat([cur_n.unsqueeze(2), x[:, :, 1:]], dim=2)
 
+        def constrain(x0: Tensor, t: Tensor) -> Tensor:  # collision constraint on the ego row, physical units
+            phys = model.normalizer.denormalize_state(clamp_current(x0))
+            ego, _ = collision.apply(phys[:, 0], batch, phys[:, 1:], ctx.agent_valid[:, 1:])
+            return torch.cat([model.normalizer.normalize_state(ego).unsqueeze(1), x0[:, 1:]], dim=1)
+
+        use_data_fn = collision is not None and collision.cfg.enabled and collision.cfg.in_solver
+
         # 3. DPM-Solver++
         solver = DPMSolverPP(VPSDE.from_config(cfg.diffusion), objective=cfg.diffusion.objective, order=order,
                              spacing=cfg.sampler.spacing)
-        x0 = solver.sample(model_fn, x_t, steps=steps, correction_fn=clamp_current, denoise_to_zero=denoise_to_zero)
+        x0 = solver.sample(model_fn, x_t, steps=steps, correction_fn=clamp_current, denoise_to_zero=denoise_to_zero,
+                           data_fn=constrain if use_data_fn else None)
         # 4. physical units
         plans = model.normalizer.denormalize_state(x0)  # [B, N, 1 + T, 4]
         plans = torch.cat([current.unsqueeze(2), plans[:, :, 1:]], dim=2)  # frame 0 bit-exact in physical units
@@ -106,12 +120,17 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
             out = phnn(plans[:, 0], batch, ctx.pooled)
             plans = torch.cat([out.trajectory.unsqueeze(1), plans[:, 1:]], dim=1)
             a_est = out.a_est
+        delay = None
+        if collision is not None and collision.cfg.enabled and collision.cfg.after_phnn:
+            ego, delay = collision.apply(plans[:, 0], batch, plans[:, 1:], ctx.agent_valid[:, 1:])
+            plans = torch.cat([ego.unsqueeze(1), plans[:, 1:]], dim=1)
         # 6. poses, invalid rows zeroed
         valid = ctx.agent_valid  # [B, N]
         vf = valid.to(plans.dtype)[..., None, None]
         traj = _to_pose(plans[:, :, 1:]) * vf  # [B, N, T, 3]
         raw_traj = _to_pose(raw[:, :, 1:]) * vf
-    return PlanOutput(trajectories=traj, ego=traj[:, 0], raw_trajectories=raw_traj, a_est=a_est, agent_valid=valid)
+    return PlanOutput(trajectories=traj, ego=traj[:, 0], raw_trajectories=raw_traj, a_est=a_est, agent_valid=valid,
+                      collision_delay=delay)
 
 
 __all__ = ["PlanOutput", "sample_plans"]

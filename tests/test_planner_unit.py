@@ -68,6 +68,12 @@ def test_config_is_validated_in_init_and_nothing_is_loaded():
         PiDiMTPlanner(mode="dream")
     with pytest.raises(TypeError):
         PiDiMTPlanner(checkpoint="x.pt")  # unknown key
+    with pytest.raises(ValueError, match="collision_guidance.*margin"):
+        PiDiMTPlanner(collision_guidance={"margin": 1.0})  # unknown constraint key, named
+    with pytest.raises(ValueError, match="margin_m"):
+        PiDiMTPlanner(collision_guidance={"margin_m": -1.0})
+    assert PiDiMTPlannerConfig(collision_guidance={"enabled": False}).collision_config() is None
+    assert PiDiMTPlannerConfig(collision_guidance={"margin_m": 1.0}).collision_config().margin_m == 1.0
     p = PiDiMTPlanner(checkpoint_path="/does/not/exist.pt")
     assert p._model is None and p.requires_scenario is False
     assert p.observation_type() is DetectionsTracks

@@ -26,9 +26,10 @@ The first steps of a multistep solver use lower orders (no history yet); with ``
 than 10 steps the last steps drop order too, as in the DPM-Solver reference code, which keeps few-step sampling
 stable. ``denoise_to_zero`` returns the data prediction at ``t_end`` (one extra network call).
 
-The solver knows nothing of the network: it calls ``model_fn(x, t) -> prediction`` with ``t`` a [B] tensor, and
-``correction_fn(x) -> x`` after every update (Pi-DiMT clamps the current-state slice there). It is deterministic
-for a given initial latent.
+The solver knows nothing of the network: it calls ``model_fn(x, t) -> prediction`` with ``t`` a [B] tensor,
+``correction_fn(x) -> x`` after every update (Pi-DiMT clamps the current-state slice there) and, if given,
+``data_fn(x0, t) -> x0`` on every data prediction before the solver uses it (a constraint on the denoised sample,
+e.g. Pi-DiMT's collision constraint). It is deterministic for a given initial latent.
 """
 from __future__ import annotations
 
@@ -41,6 +42,7 @@ from nuplan_pidimt.diffusion.sde import VPSDE
 
 ModelFn = Callable[[Tensor, Tensor], Tensor]
 CorrectionFn = Callable[[Tensor], Tensor]
+DataFn = Callable[[Tensor, Tensor], Tensor]
 
 
 def solver_timesteps(sde: VPSDE, steps: int, spacing: str = "logSNR", t_start: float = 1.0,
@@ -115,13 +117,14 @@ class DPMSolverPP:
 
     def sample(self, model_fn: ModelFn, x_start: Tensor, steps: int = 10,
                correction_fn: Optional[CorrectionFn] = None, t_start: float = 1.0, t_end: Optional[float] = None,
-               denoise_to_zero: bool = True) -> Tensor:
+               denoise_to_zero: bool = True, data_fn: Optional[DataFn] = None) -> Tensor:
         """Integrate the probability-flow ODE from ``t_start`` to ``t_end``.
 
         :param model_fn: ``(x [B, ...], t [B]) -> prediction [B, ...]`` (x0 or eps per ``objective``).
         :param x_start: initial latent [B, ...] at ``t_start``.
         :param steps: solver updates (one network call each; +1 with ``denoise_to_zero``).
         :param correction_fn: applied to the state after every update (and to ``x_start``).
+        :param data_fn: ``(x0 [B, ...], t [B]) -> x0`` applied to every data prediction (None: unchanged).
         :return: the sample [B, ...] (x at t_end, or the data prediction there with ``denoise_to_zero``).
         """
         sde = self.sde
@@ -134,7 +137,8 @@ class DPMSolverPP:
 
         def predict(x: Tensor, i: int) -> Tensor:
             t_vec = torch.full((batch,), float(ts[i]), dtype=dtype, device=x.device)
-            return to_data_prediction(sde, self.objective, x, t_vec, model_fn(x, t_vec))
+            x0 = to_data_prediction(sde, self.objective, x, t_vec, model_fn(x, t_vec))
+            return x0 if data_fn is None else data_fn(x0, t_vec)
 
         x = x_start if correction_fn is None else correction_fn(x_start)
         preds: List[Tensor] = [predict(x, 0)]  # newest last

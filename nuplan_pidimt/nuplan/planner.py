@@ -35,7 +35,7 @@ from nuplan.planning.simulation.planner.planner_report import PlannerReport
 from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTrajectory
 from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory
 
-from nuplan_pidimt.config import FeatureConfig
+from nuplan_pidimt.config import CollisionGuidanceConfig, FeatureConfig
 from nuplan_pidimt.features.builder import build_features, collate, lanes_in_range, nearest_lane
 from nuplan_pidimt.features.raw import MapLane, RawScene
 from nuplan_pidimt.features.route import RouteCorrectionConfig
@@ -69,8 +69,11 @@ class PiDiMTPlannerConfig:
     smoothing_window: int = 3  # [steps] moving average over finite-difference velocities / accelerations
     route_search_depth: int = 8  # [edges] route correction BFS limit
     num_threads: Optional[int] = None  # torch intra-op threads (None: leave torch's setting alone)
+    # collision constraint on the sampled plan (CollisionGuidanceConfig fields; None / enabled: false -> off)
+    collision_guidance: Optional[Dict[str, Any]] = None
 
     def __post_init__(self) -> None:
+        self.collision_config()  # a wrong key or value fails here, before any simulation starts
         if self.mode not in MODES:
             raise ValueError(f"PiDiMTPlanner.mode must be one of {MODES}, got {self.mode!r}")
         if not (self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:")):
@@ -89,6 +92,18 @@ class PiDiMTPlannerConfig:
     @property
     def refine_enabled(self) -> bool:
         return self.mode == "refine_only" or bool(self.refine and self.refine.get("enabled", True))
+
+    def collision_config(self) -> Optional[CollisionGuidanceConfig]:
+        """The validated collision-constraint config, or None when off."""
+        if not self.collision_guidance:
+            return None
+        fields = dict(self.collision_guidance)
+        fields.setdefault("enabled", True)
+        try:
+            cfg = CollisionGuidanceConfig(**fields)
+        except TypeError as e:
+            raise ValueError(f"PiDiMTPlanner.collision_guidance: {e}") from None
+        return cfg if cfg.enabled else None
 
 
 @dataclass(frozen=True)
@@ -174,6 +189,7 @@ class PiDiMTPlanner(AbstractPlanner):
         self._route: Optional[List[str]] = None
         self._lane_cache: Dict[str, MapLane] = {}
         self._refiner: Any = None
+        self._collision: Any = None
         self._logged_reasons: Set[str] = set()
         self._fallback_reasons: Dict[str, int] = {}
         self._feature_building_runtimes: List[float] = []
@@ -204,6 +220,11 @@ class PiDiMTPlanner(AbstractPlanner):
             ckpt = load_checkpoint(path)
             self._model = build_model(ckpt, use_ema=True, device=self._device)
             self._features_cfg = self._model.cfg.features  # type: ignore[union-attr]
+            collision_cfg = self._cfg.collision_config()
+            if collision_cfg is not None:
+                from nuplan_pidimt.physics.collision import CollisionGuidance
+
+                self._collision = CollisionGuidance(collision_cfg, self._features_cfg)
         if self._cfg.refine_enabled:
             from nuplan_pidimt.nuplan import refine_adapter
 
@@ -270,7 +291,7 @@ class PiDiMTPlanner(AbstractPlanner):
             t0 = time.perf_counter()
             gen = torch.Generator(device="cpu").manual_seed(self._cfg.seed + int(current_input.iteration.index))
             out = sample_plans(self._model, batch, steps=self._cfg.solver_steps, temperature=self._cfg.temperature,
-                               generator=gen, use_phnn=self._cfg.use_phnn)
+                               generator=gen, use_phnn=self._cfg.use_phnn, collision=self._collision)
             plan = out.ego[0].detach().cpu().numpy().astype(np.float64)
             self._inference_runtimes.append(time.perf_counter() - t0)
             if not np.all(np.isfinite(plan)):

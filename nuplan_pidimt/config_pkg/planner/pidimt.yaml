@@ -17,3 +17,5 @@ pidimt:
   smoothing_window: 3        # [steps] moving average of the finite-difference velocities / accelerations
   route_search_depth: 8      # [roadblock edges] route correction BFS limit (off-route start, gaps)
   num_threads: null          # torch intra-op CPU threads; null -> torch's default
+  collision_guidance: null   # collision constraint on the sampled plan (CollisionGuidanceConfig fields), e.g.
+                             # {enabled: true, margin_m: 0.5}; null -> off

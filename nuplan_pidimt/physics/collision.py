@@ -1,0 +1,253 @@
+"""Collision-avoidance constraint on the ego plan: delay along the plan's own path until it clears what is ahead.
+
+The paper lets the diffusion process be "guided by kinematic and collision-avoidance constraints" (Sec. I and
+VI). This module is that constraint, as a projection rather than a gradient step (no step size to tune):
+
+1. **Obstacles.** Every box is approximated by ``circles_per_box`` circles of radius ``width / 2`` on its long axis
+   (``length / 2`` for a box shorter than wide), the end ones touching its front and rear edges. They are
+   inscribed: a corner sticks out by up to ``(sqrt(2) - 1) width / 2`` (0.48 m for nuPlan's ego), which
+   ``margin_m`` is there to cover. The ego box is placed from the rear-axle plan pose
+   (``ego_rear_axle_to_center_m``). Obstacles are the decoded neighbours' predicted futures (the network's own
+   joint prediction), the other neighbours moving at their current velocity (``constant_velocity_others``) and
+   the static objects (``static_objects``).
+2. **Where the ego may be.** For an ego circle ``c`` (heading ``h``) of a path pose ``m`` and an obstacle circle
+   ``n`` at time ``k``, with ``R = r_ego + r_obstacle + margin``: write ``a = (c - n) . h`` (negative when the
+   obstacle is ahead) and ``b^2 = |c - n|^2 - a^2`` (lateral offset). If the obstacle is ahead (``a < 0``) and
+   ``b < R`` it blocks pose ``m``, and moving back from it by ``a + sqrt(R^2 - b^2)`` along ``h`` clears it: at
+   time ``k`` the ego may be at most at ``s_m - (a + sqrt(R^2 - b^2))`` (``s_m`` = arc length of pose ``m``),
+   minimised over blocked poses and circle pairs. This bound is enforced only for obstacles the plan runs into
+   (its own frame ``k`` is blocked at time ``k``), so a vehicle that crosses the path before or after the ego
+   passes is left alone. Beyond ``horizon_s`` the bound of the last checked time holds. Obstacles behind or
+   beside the ego cannot be cleared by delaying and are left alone; an obstacle already overlapping the ego box
+   at the current frame (no margin) is skipped entirely, since no delay clears it and honouring it would stop
+   the car for good. The delay needed at frame ``k`` is ``D_k = max(0, s_k - bound_k)``.
+3. **Delay profile.** A delay ``D_j`` at time ``t_j`` becomes ``D_j min(1, (t_k / t_j)^2)`` at every frame ``k``:
+   a constant deceleration from now until ``t_j`` and the same lag after it. The profile is the largest of these.
+4. **Re-timing.** The frame's new arc length is ``min_{j >= k}(s_j - delta_j)``, clamped at 0 (never backwards,
+   never ahead of the network's own timing), and the pose is read off the plan's own path there (headings too).
+
+Steps 2-4 run ``iterations`` times. Frame 0 (the current state) never moves. Everything is in the current ego
+frame, physical units; no devkit types. Glossary: B batch, T future frames, J obstacles, C circles per box.
+"""
+from __future__ import annotations
+
+from typing import Mapping, Optional, Tuple
+
+import torch
+from torch import Tensor
+
+from nuplan_pidimt.config import CollisionGuidanceConfig, FeatureConfig
+from nuplan_pidimt.physics.phnn import interpolate_path, path_arclength
+from nuplan_pidimt.schema import AgentChannel, StaticChannel
+
+
+def box_circles(center: Tensor, heading: Tensor, width: Tensor, length: Tensor,
+                num: int) -> Tuple[Tensor, Tensor]:
+    """Circles along boxes' long axes (inscribed: see the module docstring, step 1).
+
+    :param center: [..., 2] box centres [m]. :param heading: [..., 2] unit (cos, sin) of the long axis.
+    :param width: [...] [m]. :param length: [...] [m].
+    :returns: (centres [..., C, 2], radii [...]) with radius = width / 2 (or length / 2 for a box shorter than
+        wide); the end circles are tangent to the box's front and rear edges (one circle: at the centre).
+    """
+    radius = 0.5 * torch.maximum(width, length)
+    radius = torch.where(length > width, 0.5 * width, radius)
+    half_span = (0.5 * length - radius).clamp_min(0.0)  # [...]
+    if num == 1:
+        offsets = torch.zeros((1,), dtype=center.dtype, device=center.device)
+    else:
+        offsets = torch.linspace(-1.0, 1.0, num, dtype=center.dtype, device=center.device)
+    along = half_span.unsqueeze(-1) * offsets  # [..., C]
+    return center.unsqueeze(-2) + along.unsqueeze(-1) * heading.unsqueeze(-2), radius
+
+
+def path_bounds(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_c: Tensor, obs_r: Tensor,
+                obs_valid: Tensor, margin_m: float) -> Tuple[Tensor, Tensor]:
+    """How far along its path the ego may be at each time, per obstacle (step 2).
+
+    Pairs every obstacle position at time k with every ego pose m of the path (m = 0..F-1, any time).
+
+    :param ego_c: [B, F, Ce, 2] ego circle centres of the path frames. :param ego_r: [B] ego circle radius.
+    :param ego_h: [B, F, 2] unit ego heading. :param arc_s: [B, F] arc length of the path frames [m].
+    :param obs_c: [B, K, J, Co, 2] obstacle circles at times 1..K (K <= F - 1: frame k of the path is time k).
+    :param obs_r: [B, J] radii. :param obs_valid: [B, K, J].
+    :returns: (bound [B, K, J]: the largest arc length at which the ego clears obstacle j at time k, from the
+        first pose of the path that the obstacle blocks there (+inf where it blocks none), conflict [B, J]: the
+        plan itself runs into obstacle j, i.e. at some time k its frame k is blocked by the obstacle ahead).
+    """
+    k = obs_c.shape[1]
+    delta = ego_c[:, None, :, :, None, None, :] - obs_c[:, :, None, None]  # [B, K, F, Ce, J, Co, 2]
+    a = (delta * ego_h[:, None, :, None, None, None, :]).sum(-1)  # [B, K, F, Ce, J, Co] along the ego heading
+    b2 = (delta * delta).sum(-1) - a * a  # lateral offset squared
+    reach = ego_r[:, None, None, None, None, None] + obs_r[:, None, None, None, :, None] + margin_m
+    blocked = (a < 0) & (b2 < reach * reach) & obs_valid[:, :, None, None, :, None]
+    allowed = arc_s[:, None, :, None, None, None] - (a + torch.sqrt((reach * reach - b2).clamp_min(0.0)))
+    allowed = torch.where(blocked, allowed, torch.full_like(allowed, float("inf")))
+    allowed = allowed.amin(dim=(3, 5))  # [B, K, F, J] over circle pairs
+    bound = allowed.amin(dim=2)  # [B, K, J] over path poses
+    frames = torch.arange(1, k + 1, device=obs_c.device)
+    own = allowed[:, torch.arange(k, device=obs_c.device), frames]  # [B, K, J]: obstacle at k vs frame k
+    conflict = (own < arc_s[:, 1:k + 1, None]).any(dim=1)  # [B, J]
+    return bound, conflict
+
+
+def delay_profile(delay: Tensor, times_s: Tensor) -> Tensor:
+    """Step 3: ``delta_k = max_j D_j min(1, (t_k / t_j)^2)``. :param delay: [B, T]. :param times_s: [T] > 0."""
+    ratio = (times_s[:, None] / times_s[None, :]).clamp_max(1.0) ** 2  # [T_k, T_j]
+    return (delay[:, None, :] * ratio[None]).amax(-1)  # [B, T]
+
+
+def retime(arc_s: Tensor, delay: Tensor) -> Tensor:
+    """Step 4: ``s'_k = max(0, min_{j >= k}(s_j - delta_j))``. :param arc_s: [B, T]. :param delay: [B, T]."""
+    target = arc_s - delay
+    return torch.flip(torch.cummin(torch.flip(target, dims=[1]), dim=1).values, dims=[1]).clamp_min(0.0)
+
+
+class CollisionGuidance:
+    """Applies :class:`~nuplan_pidimt.config.CollisionGuidanceConfig` to ego plans (see the module docstring).
+
+    :param cfg: the constraint's settings. :param features: the feature config (future time step, agent counts).
+    """
+
+    def __init__(self, cfg: CollisionGuidanceConfig, features: FeatureConfig) -> None:
+        if not isinstance(cfg, CollisionGuidanceConfig):
+            raise ValueError(f"CollisionGuidance needs a CollisionGuidanceConfig, got {type(cfg).__name__}")
+        self.cfg = cfg
+        self.features = features
+        dt = features.future_dt_s
+        self.num_frames = max(1, min(features.future_steps, int(round(cfg.horizon_s / dt))))
+
+    def obstacles(self, batch: Mapping[str, Tensor], neighbours: Optional[Tensor], neighbours_valid: Optional[Tensor]
+                  ) -> Tuple[Tensor, Tensor, Tensor]:
+        """Obstacle circles over the checked frames.
+
+        :param batch: the physical scene batch (:mod:`nuplan_pidimt.schema`).
+        :param neighbours: [B, N - 1, 1 + T, 4] predicted neighbour states (x, y, cos, sin; frame 0 = current) or
+            None (then every neighbour moves at constant velocity when ``constant_velocity_others``).
+        :param neighbours_valid: [B, N - 1] bool.
+        :returns: (centres [B, Tc, J, C, 2], radii [B, J], valid [B, Tc, J]) with Tc the checked frames.
+        """
+        cfg, f = self.cfg, self.features
+        tc = self.num_frames
+        past, past_mask = batch["agents_past"], batch["agents_past_mask"]  # [B, A, V, 11], [B, A, V]
+        b, dtype = past.shape[0], past.dtype
+        centres, heads, widths, lengths, valids = [], [], [], [], []
+        n_pred = 0 if neighbours is None else neighbours.shape[1]
+        if n_pred:
+            fut = neighbours[:, :, 1:tc + 1]  # [B, Np, Tc, 4]
+            centres.append(fut[..., 0:2])
+            heads.append(_unit(fut[..., 2:4]))
+            cur = past[:, 1:1 + n_pred, -1]
+            widths.append(cur[..., AgentChannel.WIDTH])
+            lengths.append(cur[..., AgentChannel.LENGTH])
+            valids.append(neighbours_valid[:, :, None].expand(-1, -1, tc))
+        if cfg.constant_velocity_others and past.shape[1] > 1 + n_pred:
+            cur = past[:, 1 + n_pred:, -1]  # [B, Jo, 11]
+            t = torch.arange(1, tc + 1, dtype=dtype, device=past.device) * f.future_dt_s  # [Tc]
+            xy = cur[..., None, 0:2] + t[None, None, :, None] * cur[..., None, AgentChannel.VX:AgentChannel.VY + 1]
+            centres.append(xy)
+            heads.append(_unit(cur[..., None, AgentChannel.COS:AgentChannel.SIN + 1]).expand(-1, -1, tc, -1))
+            widths.append(cur[..., AgentChannel.WIDTH])
+            lengths.append(cur[..., AgentChannel.LENGTH])
+            valids.append(past_mask[:, 1 + n_pred:, -1, None].expand(-1, -1, tc))
+        if cfg.static_objects and "static_objects" in batch:
+            st, st_mask = batch["static_objects"], batch["static_objects_mask"]  # [B, S, 10], [B, S]
+            centres.append(st[..., None, 0:2].expand(-1, -1, tc, -1))
+            heads.append(_unit(st[..., None, StaticChannel.COS:StaticChannel.SIN + 1]).expand(-1, -1, tc, -1))
+            widths.append(st[..., StaticChannel.WIDTH])
+            lengths.append(st[..., StaticChannel.LENGTH])
+            valids.append(st_mask[:, :, None].expand(-1, -1, tc))
+        if not centres:
+            empty = torch.zeros((b, tc, 0, cfg.circles_per_box, 2), dtype=dtype, device=past.device)
+            return empty, torch.zeros((b, 0), dtype=dtype, device=past.device), torch.zeros(
+                (b, tc, 0), dtype=torch.bool, device=past.device)
+        centre = torch.cat(centres, dim=1)  # [B, J, Tc, 2]
+        head = torch.cat(heads, dim=1)
+        width, length = torch.cat(widths, dim=1), torch.cat(lengths, dim=1)  # [B, J]
+        valid = torch.cat(valids, dim=1)  # [B, J, Tc]
+        circles, radius = box_circles(centre, head, width[:, :, None].expand_as(centre[..., 0]),
+                                      length[:, :, None].expand_as(centre[..., 0]), cfg.circles_per_box)
+        valid = valid & torch.isfinite(circles).all(-1).all(-1) & (width > 0)[:, :, None] & (length > 0)[:, :, None]
+        return circles.transpose(1, 2), radius[:, :, 0], valid.transpose(1, 2)
+
+    def ego_circles(self, plan: Tensor, batch: Mapping[str, Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
+        """Ego circles of plan frames: (centres [B, F, C, 2], radius [B], unit heading [B, F, 2])."""
+        ego = batch["agents_past"][:, 0, -1]  # [B, 11]
+        head = _unit(plan[..., 2:4])
+        centre = plan[..., 0:2] + self.cfg.ego_rear_axle_to_center_m * head
+        width, length = ego[:, AgentChannel.WIDTH], ego[:, AgentChannel.LENGTH]  # [B]
+        f = plan.shape[1]
+        circles, radius = box_circles(centre, head, width[:, None].expand(-1, f), length[:, None].expand(-1, f),
+                                      self.cfg.circles_per_box)
+        return circles, radius[:, 0], head
+
+    def apply(self, ego_plan: Tensor, batch: Mapping[str, Tensor], neighbours: Optional[Tensor] = None,
+              neighbours_valid: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+        """Delay the ego plan until it clears the obstacles (module docstring, steps 1-4).
+
+        :param ego_plan: [B, 1 + T, 4] physical ego plan (x, y, cos, sin; rear axle), frame 0 = current.
+        :param batch: the physical scene batch. :param neighbours: [B, N - 1, 1 + T, 4] predicted neighbours
+            (physical, centres) or None. :param neighbours_valid: [B, N - 1] bool.
+        :returns: (plan [B, 1 + T, 4], delay [B, T] applied [m], >= 0).
+        """
+        tc = self.num_frames
+        obs_c, obs_r, obs_valid = self.obstacles(batch, neighbours, neighbours_valid)
+        now_c, ego_r, _ = self.ego_circles(ego_plan[:, :1], batch)  # current frame
+        if obs_c.shape[2]:  # drop obstacles already overlapping the ego now (nothing to clear by delaying)
+            overlap = _overlaps_now(now_c[:, 0], ego_r, obs_c[:, 0], obs_r)  # [B, J]
+            obs_valid = obs_valid & ~overlap[:, None, :]
+        times = torch.arange(1, ego_plan.shape[1], dtype=ego_plan.dtype, device=ego_plan.device)
+        times = times * self.features.future_dt_s  # [T]
+        plan = ego_plan
+        total = torch.zeros(ego_plan.shape[0], ego_plan.shape[1] - 1, dtype=ego_plan.dtype, device=ego_plan.device)
+        for _ in range(self.cfg.iterations):
+            ego_c, _, ego_h = self.ego_circles(plan[:, :tc + 1], batch)
+            near = _near_path(ego_c, ego_r, obs_c, obs_r, obs_valid, self.cfg.margin_m)  # [J] any in the batch
+            if not bool(near.any()):
+                break
+            arc, _ = path_arclength(plan[..., 0:2])  # [B, 1 + T]
+            bound, conflict = path_bounds(ego_c, ego_r, ego_h, arc[:, :tc + 1], obs_c[:, :, near], obs_r[:, near],
+                                          obs_valid[:, :, near], self.cfg.margin_m)
+            if not bool(conflict.any()):
+                break
+            bound = torch.where(conflict[:, None, :], bound, torch.full_like(bound, float("inf"))).amin(-1)
+            # beyond the checked horizon the obstacles are held where they were at its last frame
+            bound = torch.cat([bound, bound[:, -1:].expand(-1, plan.shape[1] - 1 - tc)], dim=1)  # [B, T]
+            need = (arc[:, 1:] - bound).clamp_min(0.0)  # [B, T] delay at each frame
+            new_s = retime(arc[:, 1:], delay_profile(need, times))  # [B, T]
+            total = total + (arc[:, 1:] - new_s)
+            pts, hdg = interpolate_path(plan[..., 0:2], plan[..., 2:4], new_s)
+            plan = torch.cat([plan[:, :1], torch.cat([pts, hdg], dim=-1)], dim=1)
+        return plan, total
+
+
+def _near_path(ego_c: Tensor, ego_r: Tensor, obs_c: Tensor, obs_r: Tensor, obs_valid: Tensor,
+               margin_m: float) -> Tensor:
+    """[J] True for obstacles whose circles come within reach of any path pose at any checked time (a cheap
+    pre-filter of :func:`path_bounds`: box centres against the bounding radius of each box's circles).
+
+    :param ego_c: [B, F, Ce, 2]. :param obs_c: [B, K, J, Co, 2]. :param obs_valid: [B, K, J].
+    """
+    ego_mid, obs_mid = ego_c.mean(-2), obs_c.mean(-2)  # [B, F, 2], [B, K, J, 2]
+    ego_span = (ego_c - ego_mid.unsqueeze(-2)).norm(dim=-1).amax(-1).amax(-1) + ego_r  # [B]
+    obs_span = (obs_c - obs_mid.unsqueeze(-2)).norm(dim=-1).amax(-1).amax(1) + obs_r  # [B, J]
+    d = (ego_mid[:, None, :, None] - obs_mid[:, :, None]).norm(dim=-1).amin(2)  # [B, K, J] over path poses
+    near = (d < (ego_span[:, None, None] + obs_span[:, None] + margin_m)) & obs_valid
+    return near.any(1).any(0)
+
+
+def _overlaps_now(ego_c: Tensor, ego_r: Tensor, obs_c: Tensor, obs_r: Tensor) -> Tensor:
+    """[B, J] True where an obstacle's circles overlap the ego's at the current frame (no margin).
+
+    :param ego_c: [B, C, 2]. :param ego_r: [B]. :param obs_c: [B, J, C, 2]. :param obs_r: [B, J].
+    """
+    d = (ego_c[:, None, :, None, :] - obs_c[:, :, None, :, :]).norm(dim=-1)  # [B, J, Ce, Co]
+    reach = ego_r[:, None, None, None] + obs_r[:, :, None, None]
+    return (d < reach).flatten(2).any(-1)
+
+
+def _unit(v: Tensor) -> Tensor:
+    return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
+
+
+__all__ = ["CollisionGuidance", "box_circles", "path_bounds", "delay_profile", "retime"]

@@ -1,0 +1,201 @@
+"""Collision constraint (physics.collision): hand-computed stop points, what it must leave alone, sampler wiring."""
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from nuplan_pidimt.config import CollisionGuidanceConfig, FeatureConfig
+from nuplan_pidimt.diffusion.sde import VPSDE
+from nuplan_pidimt.diffusion.solver import DPMSolverPP
+from nuplan_pidimt.physics.collision import CollisionGuidance, box_circles, delay_profile, retime
+from nuplan_pidimt.schema import AgentChannel, StaticChannel
+
+FEAT = FeatureConfig(future_steps=80, num_neighbors=6, num_predicted_neighbors=2, num_static_objects=2)
+EGO_W, EGO_L, OFFSET = 2.297, 5.176, 1.461  # nuPlan's Pacifica; rear axle -> centre [m]
+T = FEAT.future_steps
+TIMES = torch.arange(0, T + 1, dtype=torch.float32) * FEAT.future_dt_s  # [1 + T] incl. the current frame
+
+
+def scene():
+    """Ego alone at the origin heading +x; no neighbours, no static objects."""
+    a, v = FEAT.num_agents, FEAT.past_frames
+    past = torch.zeros(1, a, v, 11)
+    mask = torch.zeros(1, a, v, dtype=torch.bool)
+    past[0, 0, :, AgentChannel.COS] = 1.0
+    past[0, 0, :, AgentChannel.WIDTH], past[0, 0, :, AgentChannel.LENGTH] = EGO_W, EGO_L
+    mask[0, 0] = True
+    s = FEAT.num_static_objects
+    batch = dict(agents_past=past, agents_past_mask=mask, static_objects=torch.zeros(1, s, 10),
+                 static_objects_mask=torch.zeros(1, s, dtype=torch.bool))
+    neighbours = torch.zeros(1, FEAT.num_predicted_neighbors, T + 1, 4)
+    neighbours[..., 2] = 1.0
+    return batch, neighbours, torch.zeros(1, FEAT.num_predicted_neighbors, dtype=torch.bool)
+
+
+def set_agent(batch, i: int, x: float, y: float, vx: float = 0.0, vy: float = 0.0, width: float = 2.0,
+              length: float = 5.0, heading: float = 0.0) -> None:
+    row = batch["agents_past"][0, i, -1]
+    row[AgentChannel.X], row[AgentChannel.Y] = x, y
+    row[AgentChannel.COS], row[AgentChannel.SIN] = math.cos(heading), math.sin(heading)
+    row[AgentChannel.VX], row[AgentChannel.VY] = vx, vy
+    row[AgentChannel.WIDTH], row[AgentChannel.LENGTH] = width, length
+    batch["agents_past_mask"][0, i, -1] = True
+
+
+def straight_plan(speed_mps: float) -> torch.Tensor:
+    plan = torch.zeros(1, T + 1, 4)
+    plan[0, :, 0] = speed_mps * TIMES
+    plan[0, :, 2] = 1.0
+    return plan
+
+
+def guidance(**kw) -> CollisionGuidance:
+    return CollisionGuidance(CollisionGuidanceConfig(enabled=True, **kw), FEAT)
+
+
+def test_stops_behind_a_stationary_lead_at_the_hand_computed_point() -> None:
+    batch, nb, valid = scene()
+    set_agent(batch, 1, x=20.0, y=0.0)  # decoded neighbour 1: stopped car, centre 20 m ahead
+    nb[0, 0, :, 0] = 20.0
+    valid[0, 0] = True
+    out, delay = guidance(margin_m=0.5).apply(straight_plan(10.0), batch, nb, valid)
+    # ego front circle: centre = rear axle + 1.461 + (5.176 / 2 - 2.297 / 2), radius 2.297 / 2;
+    # lead rear circle: centre 20 - (2.5 - 1.0), radius 1.0; gap = radii + margin
+    stop_x = 20.0 - 1.5 - (EGO_W / 2 + 1.0 + 0.5) - (OFFSET + EGO_L / 2 - EGO_W / 2)
+    assert stop_x == pytest.approx(12.951, abs=1e-3)
+    x = out[0, :, 0]
+    assert float(x.max()) == pytest.approx(stop_x, abs=1e-4)
+    assert torch.all(x[1:] >= x[:-1] - 1e-6)  # never backwards
+    assert torch.all(x <= straight_plan(10.0)[0, :, 0] + 1e-5)  # never ahead of the network's timing
+    assert float(x[1]) < 1.0  # starts braking now (the network's plan had 1.0 m at 0.1 s)
+    assert torch.allclose(out[0, :, 1], torch.zeros(T + 1)) and torch.allclose(out[0, :, 2], torch.ones(T + 1))
+    assert delay.shape == (1, T) and float(delay[0, -1]) == pytest.approx(80.0 - stop_x, abs=1e-3)
+
+
+@pytest.mark.parametrize("where", ["adjacent_lane", "behind", "overlapping_now"])
+def test_leaves_the_plan_alone_when_delaying_cannot_or_need_not_help(where: str) -> None:
+    batch, nb, valid = scene()
+    x, y = {"adjacent_lane": (20.0, 3.7), "behind": (-10.0, 0.0), "overlapping_now": (3.0, 0.0)}[where]
+    set_agent(batch, 1, x=x, y=y)
+    nb[0, 0, :, 0], nb[0, 0, :, 1] = x, y
+    valid[0, 0] = True
+    plan = straight_plan(10.0)
+    out, delay = guidance().apply(plan, batch, nb, valid)
+    assert torch.equal(out, plan) and float(delay.abs().max()) == 0.0
+
+
+def test_crossing_vehicle_yielded_to_only_when_the_plan_runs_into_it() -> None:
+    # a non-decoded neighbour (constant velocity) crossing the ego's path at x = 40 m, heading +y at 10 m/s
+    def crossing_at(t_cross_s: float):
+        batch, nb, valid = scene()
+        set_agent(batch, 5, x=40.0, y=-10.0 * t_cross_s, vy=10.0, heading=math.pi / 2)
+        return batch, nb, valid
+
+    g = guidance(margin_m=0.5, horizon_s=8.0)
+    plan = straight_plan(10.0)  # the ego is at x = 40 - 4 (front at 40) around t = 3.6 s
+    # it crosses at 1 s, long before the ego gets there: nothing to do
+    out, _ = g.apply(plan, *crossing_at(1.0))
+    assert torch.equal(out, plan)
+    # it crosses at 3.6 s, right when the ego would: the ego waits behind it
+    out, delay = g.apply(plan, *crossing_at(3.6))
+    assert float(delay.max()) > 1.0
+    batch, _, _ = crossing_at(3.6)
+    ego_c, ego_r, _ = g.ego_circles(out[:, 1:], batch)  # [1, T, C, 2]
+    cur = batch["agents_past"][0, 5, -1]
+    t = TIMES[1:]
+    agent_xy = torch.stack([torch.full_like(t, 40.0), cur[AgentChannel.Y] + 10.0 * t], dim=-1)  # [T, 2]
+    agent_c, agent_r = box_circles(agent_xy, torch.tensor([0.0, 1.0]).expand(T, 2), torch.full((T,), 2.0),
+                                   torch.full((T,), 5.0), 3)
+    gap = (ego_c[0, :, :, None] - agent_c[:, None]).norm(dim=-1).amin(dim=(1, 2))  # [T]
+    assert float(gap.min()) >= float(ego_r[0] + agent_r[0]) - 1e-4  # the circles never overlap
+
+
+def test_static_objects_and_the_switches() -> None:
+    batch, nb, valid = scene()
+    st = batch["static_objects"][0, 0]
+    st[StaticChannel.X], st[StaticChannel.COS] = 15.0, 1.0
+    st[StaticChannel.WIDTH], st[StaticChannel.LENGTH] = 0.5, 0.5  # a cone: one circle of radius 0.25 m
+    batch["static_objects_mask"][0, 0] = True
+    plan = straight_plan(5.0)
+    out, _ = guidance(margin_m=0.0).apply(plan, batch, nb, valid)
+    front = OFFSET + EGO_L / 2 - EGO_W / 2 + EGO_W / 2  # rear axle -> front circle's leading point [m]
+    assert float(out[0, :, 0].max()) == pytest.approx(15.0 - 0.25 - front, abs=1e-4)
+    off, _ = guidance(static_objects=False).apply(plan, batch, nb, valid)
+    assert torch.equal(off, plan)
+
+
+def test_delay_profile_and_retime_by_hand() -> None:
+    times = torch.tensor([1.0, 2.0, 4.0])
+    d = delay_profile(torch.tensor([[0.0, 4.0, 0.0]]), times)  # 4 m of delay needed at 2 s
+    assert torch.allclose(d, torch.tensor([[1.0, 4.0, 4.0]]))  # (1/2)^2 * 4 before, carried after
+    s = retime(torch.tensor([[1.0, 2.0, 3.0]]), torch.tensor([[0.0, 1.5, 0.5]]))
+    assert torch.allclose(s, torch.tensor([[0.5, 0.5, 2.5]]))  # min over later targets: 1, 0.5, 2.5
+    assert torch.allclose(retime(torch.tensor([[1.0, 2.0]]), torch.tensor([[3.0, 3.0]])), torch.zeros(1, 2))
+
+
+def test_config_is_validated() -> None:
+    with pytest.raises(ValueError, match="margin_m"):
+        CollisionGuidanceConfig(margin_m=-1.0)
+    with pytest.raises(ValueError, match="iterations"):
+        CollisionGuidanceConfig(iterations=0)
+    with pytest.raises(ValueError, match="CollisionGuidanceConfig"):
+        CollisionGuidance({"enabled": True}, FEAT)  # type: ignore[arg-type]
+
+
+def test_solver_data_fn_sees_every_prediction() -> None:
+    sde = VPSDE()
+    seen = []
+
+    def data_fn(x0, t):
+        seen.append(float(t[0]))
+        return x0
+
+    x = torch.randn(2, 3, generator=torch.Generator().manual_seed(0))
+    solver = DPMSolverPP(sde)
+    plain = solver.sample(lambda x_, t_: 0.5 * x_, x, steps=5)
+    hooked = solver.sample(lambda x_, t_: 0.5 * x_, x, steps=5, data_fn=data_fn)
+    assert torch.equal(plain, hooked) and len(seen) == 6  # 5 steps + denoise to zero
+    zeroed = solver.sample(lambda x_, t_: 0.5 * x_, x, steps=5, data_fn=lambda x0, t: torch.zeros_like(x0))
+    assert torch.equal(zeroed, torch.zeros_like(x))  # denoise-to-zero returns the (constrained) prediction
+
+
+def test_sample_plans_applies_it_in_the_solver_and_after_phnn() -> None:
+    from test_inference_plans import FEAT as TINY, StandIn, make_batch, tiny_cfg
+
+    from nuplan_pidimt.inference import sample_plans
+
+    cfg = tiny_cfg(phnn=True)
+    t_frames = TINY.future_steps
+    k = torch.arange(0, t_frames + 1, dtype=torch.float32)
+    plan = torch.zeros(3, TINY.num_decoded_agents, 1 + t_frames, 4)
+    plan[:, 0, :, 0] = 1.0 * k  # the ego's x0 oracle: 10 m/s straight ahead
+    plan[..., 2] = 1.0
+    plan[:, 1:, :, 0] = 100.0  # neighbours far ahead
+    model = StandIn(cfg, lambda x, t: model.normalizer.normalize_state(plan))
+    batch = make_batch()
+    batch["agents_past"][:, 0, -1, AgentChannel.COS:AgentChannel.SIN + 1] = torch.tensor([1.0, 0.0])
+    batch["agents_past"][:, 0, -1, AgentChannel.WIDTH] = EGO_W
+    batch["agents_past"][:, 0, -1, AgentChannel.LENGTH] = EGO_L
+    batch["agents_past"][:, 1:] = 0.0
+    batch["agents_past_mask"][:, 1:] = False
+    batch["static_objects_mask"][:] = False
+    g = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0), TINY)
+    off = sample_plans(model, batch, steps=3)
+    on = sample_plans(model, batch, steps=3, collision=g)
+    assert torch.equal(on.ego, off.ego)  # nothing in the way: bit-identical
+    assert on.collision_delay is not None and float(on.collision_delay.abs().max()) == 0.0
+    # a cone 9 m ahead: every sample stops before it, also after the PHNN re-timed the first frames
+    batch["static_objects"][:, 0, :] = 0.0
+    batch["static_objects"][:, 0, StaticChannel.X] = 9.0
+    batch["static_objects"][:, 0, StaticChannel.COS] = 1.0
+    batch["static_objects"][:, 0, StaticChannel.WIDTH] = 0.5
+    batch["static_objects"][:, 0, StaticChannel.LENGTH] = 0.5
+    batch["static_objects_mask"][:, 0] = True
+    on = sample_plans(model, batch, steps=3, collision=g)
+    front = OFFSET + EGO_L / 2
+    assert float(on.ego[..., 0].max()) <= 9.0 - 0.25 - front + 1e-4
+    assert float(off.ego[..., 0].max()) > 9.0
+    only_solver = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0, after_phnn=False), TINY)
+    assert sample_plans(model, batch, steps=3, collision=only_solver).collision_delay is None
