@@ -176,7 +176,8 @@ class CollisionGuidanceConfig:
     """
 
     enabled: bool = False
-    margin_m: float = 0.5  # [m] clearance added to the sum of the two circles' radii
+    margin_m: float = 0.5  # [m] longitudinal clearance added to the sum of the two circles' radii
+    headway_s: float = 0.0  # [s] plus this time at the ego's current speed (IDM's v * T term)
     horizon_s: float = 5.0  # [s] plan frames up to this time are checked
     in_solver: bool = True  # apply to every data prediction of the solver (the network denoises the delayed plan)
     after_phnn: bool = True  # apply once more to the final plan (PHNN re-times the first S frames)
@@ -184,10 +185,12 @@ class CollisionGuidanceConfig:
     circles_per_box: int = 3  # circles along each box's length
     ego_rear_axle_to_center_m: float = 1.461  # [m] plan poses are the rear axle; nuPlan's Pacifica
     constant_velocity_others: bool = True  # agents beyond the decoded ones move at their current velocity
+    constant_velocity_decoded: bool = False  # the decoded neighbours also get a constant-velocity copy
     static_objects: bool = True  # static objects are obstacles too
 
     def __post_init__(self) -> None:
         _check(self.margin_m >= 0, f"CollisionGuidanceConfig.margin_m must be >= 0, got {self.margin_m}")
+        _check(self.headway_s >= 0, f"CollisionGuidanceConfig.headway_s must be >= 0, got {self.headway_s}")
         _check(self.horizon_s > 0, f"CollisionGuidanceConfig.horizon_s must be > 0, got {self.horizon_s}")
         _check(self.iterations >= 1, f"CollisionGuidanceConfig.iterations must be >= 1, got {self.iterations}")
         _check(self.circles_per_box >= 1,

@@ -74,10 +74,22 @@ def test_stops_behind_a_stationary_lead_at_the_hand_computed_point() -> None:
     assert delay.shape == (1, T) and float(delay[0, -1]) == pytest.approx(80.0 - stop_x, abs=1e-3)
 
 
-@pytest.mark.parametrize("where", ["adjacent_lane", "behind", "overlapping_now"])
+def test_headway_adds_the_current_speed_times_headway_to_the_clearance() -> None:
+    batch, nb, valid = scene()
+    batch["agents_past"][0, 0, -1, AgentChannel.VX] = 10.0  # ego at 10 m/s now
+    set_agent(batch, 1, x=40.0, y=0.0)
+    nb[0, 0, :, 0] = 40.0
+    valid[0, 0] = True
+    out, _ = guidance(margin_m=0.5, headway_s=1.0).apply(straight_plan(10.0), batch, nb, valid)
+    stop_x = 40.0 - 1.5 - (EGO_W / 2 + 1.0 + 0.5 + 10.0) - (OFFSET + EGO_L / 2 - EGO_W / 2)  # 10 m more gap
+    assert float(out[0, :, 0].max()) == pytest.approx(stop_x, abs=1e-4)
+
+
+@pytest.mark.parametrize("where", ["adjacent_lane", "next_lane_close", "behind", "overlapping_now"])
 def test_leaves_the_plan_alone_when_delaying_cannot_or_need_not_help(where: str) -> None:
     batch, nb, valid = scene()
-    x, y = {"adjacent_lane": (20.0, 3.7), "behind": (-10.0, 0.0), "overlapping_now": (3.0, 0.0)}[where]
+    x, y = {"adjacent_lane": (20.0, 3.7), "next_lane_close": (20.0, 2.2), "behind": (-10.0, 0.0),
+            "overlapping_now": (3.0, 0.0)}[where]
     set_agent(batch, 1, x=x, y=y)
     nb[0, 0, :, 0], nb[0, 0, :, 1] = x, y
     valid[0, 0] = True
@@ -199,3 +211,14 @@ def test_sample_plans_applies_it_in_the_solver_and_after_phnn() -> None:
     assert float(off.ego[..., 0].max()) > 9.0
     only_solver = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0, after_phnn=False), TINY)
     assert sample_plans(model, batch, steps=3, collision=only_solver).collision_delay is None
+
+
+def test_constant_velocity_copy_of_the_decoded_neighbours() -> None:
+    batch, nb, valid = scene()
+    set_agent(batch, 1, x=20.0, y=0.0)  # stopped now ...
+    nb[0, 0, :, 0] = 20.0 + 30.0 * TIMES  # ... but predicted to drive off at 30 m/s
+    valid[0, 0] = True
+    plan = straight_plan(10.0)
+    assert torch.equal(guidance().apply(plan, batch, nb, valid)[0], plan)  # the prediction alone: nothing ahead
+    out, _ = guidance(constant_velocity_decoded=True).apply(plan, batch, nb, valid)
+    assert float(out[0, :, 0].max()) == pytest.approx(12.951, abs=1e-3)  # its current velocity: stop behind it

@@ -8,17 +8,20 @@ VI). This module is that constraint, as a projection rather than a gradient step
    inscribed: a corner sticks out by up to ``(sqrt(2) - 1) width / 2`` (0.48 m for nuPlan's ego), which
    ``margin_m`` is there to cover. The ego box is placed from the rear-axle plan pose
    (``ego_rear_axle_to_center_m``). Obstacles are the decoded neighbours' predicted futures (the network's own
-   joint prediction), the other neighbours moving at their current velocity (``constant_velocity_others``) and
-   the static objects (``static_objects``).
+   joint prediction), the other neighbours moving at their current velocity (``constant_velocity_others``; with
+   ``constant_velocity_decoded`` the decoded ones too, as a second, constant-velocity copy) and the static objects
+   (``static_objects``).
 2. **Where the ego may be.** For an ego circle ``c`` (heading ``h``) of a path pose ``m`` and an obstacle circle
-   ``n`` at time ``k``, with ``R = r_ego + r_obstacle + margin``: write ``a = (c - n) . h`` (negative when the
+   ``n`` at time ``k``, with ``R = r_ego + r_obstacle + margin`` (``margin = margin_m + headway_s * v``, ``v`` the
+   ego's current speed): write ``a = (c - n) . h`` (negative when the
    obstacle is ahead) and ``b^2 = |c - n|^2 - a^2`` (lateral offset). If the obstacle is ahead (``a < 0``) and
    ``b < R`` it blocks pose ``m``, and moving back from it by ``a + sqrt(R^2 - b^2)`` along ``h`` clears it: at
    time ``k`` the ego may be at most at ``s_m - (a + sqrt(R^2 - b^2))`` (``s_m`` = arc length of pose ``m``),
    minimised over blocked poses and circle pairs. This bound is enforced only for obstacles the plan runs into
    (its own frame ``k`` is blocked at time ``k``), so a vehicle that crosses the path before or after the ego
-   passes is left alone. Beyond ``horizon_s`` the bound of the last checked time holds. Obstacles behind or
-   beside the ego cannot be cleared by delaying and are left alone; an obstacle already overlapping the ego box
+   passes is left alone. Beyond ``horizon_s`` the bound of the last checked time holds. Obstacles whose centre is
+   behind the ego's centre now (followers, vehicles overtaking) cannot be cleared by delaying and are left alone,
+   as are pose pairs where the obstacle is behind or beside the ego circle; an obstacle already overlapping the ego box
    at the current frame (no margin) is skipped entirely, since no delay clears it and honouring it would stop
    the car for good. The delay needed at frame ``k`` is ``D_k = max(0, s_k - bound_k)``.
 3. **Delay profile.** A delay ``D_j`` at time ``t_j`` becomes ``D_j min(1, (t_k / t_j)^2)`` at every frame ``k``:
@@ -62,7 +65,7 @@ def box_circles(center: Tensor, heading: Tensor, width: Tensor, length: Tensor,
 
 
 def path_bounds(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_c: Tensor, obs_r: Tensor,
-                obs_valid: Tensor, margin_m: float) -> Tuple[Tensor, Tensor]:
+                obs_valid: Tensor, margin_m: Tensor) -> Tuple[Tensor, Tensor]:
     """How far along its path the ego may be at each time, per obstacle (step 2).
 
     Pairs every obstacle position at time k with every ego pose m of the path (m = 0..F-1, any time).
@@ -70,7 +73,7 @@ def path_bounds(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_
     :param ego_c: [B, F, Ce, 2] ego circle centres of the path frames. :param ego_r: [B] ego circle radius.
     :param ego_h: [B, F, 2] unit ego heading. :param arc_s: [B, F] arc length of the path frames [m].
     :param obs_c: [B, K, J, Co, 2] obstacle circles at times 1..K (K <= F - 1: frame k of the path is time k).
-    :param obs_r: [B, J] radii. :param obs_valid: [B, K, J].
+    :param obs_r: [B, J] radii. :param obs_valid: [B, K, J]. :param margin_m: [B] longitudinal clearance [m].
     :returns: (bound [B, K, J]: the largest arc length at which the ego clears obstacle j at time k, from the
         first pose of the path that the obstacle blocks there (+inf where it blocks none), conflict [B, J]: the
         plan itself runs into obstacle j, i.e. at some time k its frame k is blocked by the obstacle ahead).
@@ -79,8 +82,9 @@ def path_bounds(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_
     delta = ego_c[:, None, :, :, None, None, :] - obs_c[:, :, None, None]  # [B, K, F, Ce, J, Co, 2]
     a = (delta * ego_h[:, None, :, None, None, None, :]).sum(-1)  # [B, K, F, Ce, J, Co] along the ego heading
     b2 = (delta * delta).sum(-1) - a * a  # lateral offset squared
-    reach = ego_r[:, None, None, None, None, None] + obs_r[:, None, None, None, :, None] + margin_m
-    blocked = (a < 0) & (b2 < reach * reach) & obs_valid[:, :, None, None, :, None]
+    touch = ego_r[:, None, None, None, None, None] + obs_r[:, None, None, None, :, None]  # radii sum
+    reach = touch + margin_m[:, None, None, None, None, None]
+    blocked = (a < 0) & (b2 < touch * touch) & obs_valid[:, :, None, None, :, None]  # overlap laterally
     allowed = arc_s[:, None, :, None, None, None] - (a + torch.sqrt((reach * reach - b2).clamp_min(0.0)))
     allowed = torch.where(blocked, allowed, torch.full_like(allowed, float("inf")))
     allowed = allowed.amin(dim=(3, 5))  # [B, K, F, J] over circle pairs
@@ -118,41 +122,46 @@ class CollisionGuidance:
         self.num_frames = max(1, min(features.future_steps, int(round(cfg.horizon_s / dt))))
 
     def obstacles(self, batch: Mapping[str, Tensor], neighbours: Optional[Tensor], neighbours_valid: Optional[Tensor]
-                  ) -> Tuple[Tensor, Tensor, Tensor]:
+                  ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
         """Obstacle circles over the checked frames.
 
         :param batch: the physical scene batch (:mod:`nuplan_pidimt.schema`).
         :param neighbours: [B, N - 1, 1 + T, 4] predicted neighbour states (x, y, cos, sin; frame 0 = current) or
             None (then every neighbour moves at constant velocity when ``constant_velocity_others``).
         :param neighbours_valid: [B, N - 1] bool.
-        :returns: (centres [B, Tc, J, C, 2], radii [B, J], valid [B, Tc, J]) with Tc the checked frames.
+        :returns: (centres [B, Tc, J, C, 2], radii [B, J], valid [B, Tc, J], current box centres [B, J, 2]) with
+            Tc the checked frames.
         """
         cfg, f = self.cfg, self.features
         tc = self.num_frames
         past, past_mask = batch["agents_past"], batch["agents_past_mask"]  # [B, A, V, 11], [B, A, V]
         b, dtype = past.shape[0], past.dtype
-        centres, heads, widths, lengths, valids = [], [], [], [], []
+        centres, heads, widths, lengths, valids, nows = [], [], [], [], [], []
         n_pred = 0 if neighbours is None else neighbours.shape[1]
         if n_pred:
             fut = neighbours[:, :, 1:tc + 1]  # [B, Np, Tc, 4]
             centres.append(fut[..., 0:2])
             heads.append(_unit(fut[..., 2:4]))
+            nows.append(neighbours[:, :, 0, 0:2])
             cur = past[:, 1:1 + n_pred, -1]
             widths.append(cur[..., AgentChannel.WIDTH])
             lengths.append(cur[..., AgentChannel.LENGTH])
             valids.append(neighbours_valid[:, :, None].expand(-1, -1, tc))
-        if cfg.constant_velocity_others and past.shape[1] > 1 + n_pred:
-            cur = past[:, 1 + n_pred:, -1]  # [B, Jo, 11]
+        first_cv = 1 if cfg.constant_velocity_decoded else 1 + n_pred
+        if cfg.constant_velocity_others and past.shape[1] > first_cv:
+            cur = past[:, first_cv:, -1]  # [B, Jo, 11]
             t = torch.arange(1, tc + 1, dtype=dtype, device=past.device) * f.future_dt_s  # [Tc]
             xy = cur[..., None, 0:2] + t[None, None, :, None] * cur[..., None, AgentChannel.VX:AgentChannel.VY + 1]
             centres.append(xy)
+            nows.append(cur[..., 0:2])
             heads.append(_unit(cur[..., None, AgentChannel.COS:AgentChannel.SIN + 1]).expand(-1, -1, tc, -1))
             widths.append(cur[..., AgentChannel.WIDTH])
             lengths.append(cur[..., AgentChannel.LENGTH])
-            valids.append(past_mask[:, 1 + n_pred:, -1, None].expand(-1, -1, tc))
+            valids.append(past_mask[:, first_cv:, -1, None].expand(-1, -1, tc))
         if cfg.static_objects and "static_objects" in batch:
             st, st_mask = batch["static_objects"], batch["static_objects_mask"]  # [B, S, 10], [B, S]
             centres.append(st[..., None, 0:2].expand(-1, -1, tc, -1))
+            nows.append(st[..., 0:2])
             heads.append(_unit(st[..., None, StaticChannel.COS:StaticChannel.SIN + 1]).expand(-1, -1, tc, -1))
             widths.append(st[..., StaticChannel.WIDTH])
             lengths.append(st[..., StaticChannel.LENGTH])
@@ -160,7 +169,7 @@ class CollisionGuidance:
         if not centres:
             empty = torch.zeros((b, tc, 0, cfg.circles_per_box, 2), dtype=dtype, device=past.device)
             return empty, torch.zeros((b, 0), dtype=dtype, device=past.device), torch.zeros(
-                (b, tc, 0), dtype=torch.bool, device=past.device)
+                (b, tc, 0), dtype=torch.bool, device=past.device), torch.zeros((b, 0, 2), dtype=dtype, device=past.device)
         centre = torch.cat(centres, dim=1)  # [B, J, Tc, 2]
         head = torch.cat(heads, dim=1)
         width, length = torch.cat(widths, dim=1), torch.cat(lengths, dim=1)  # [B, J]
@@ -168,7 +177,7 @@ class CollisionGuidance:
         circles, radius = box_circles(centre, head, width[:, :, None].expand_as(centre[..., 0]),
                                       length[:, :, None].expand_as(centre[..., 0]), cfg.circles_per_box)
         valid = valid & torch.isfinite(circles).all(-1).all(-1) & (width > 0)[:, :, None] & (length > 0)[:, :, None]
-        return circles.transpose(1, 2), radius[:, :, 0], valid.transpose(1, 2)
+        return circles.transpose(1, 2), radius[:, :, 0], valid.transpose(1, 2), torch.cat(nows, dim=1)
 
     def ego_circles(self, plan: Tensor, batch: Mapping[str, Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
         """Ego circles of plan frames: (centres [B, F, C, 2], radius [B], unit heading [B, F, 2])."""
@@ -191,23 +200,30 @@ class CollisionGuidance:
         :returns: (plan [B, 1 + T, 4], delay [B, T] applied [m], >= 0).
         """
         tc = self.num_frames
-        obs_c, obs_r, obs_valid = self.obstacles(batch, neighbours, neighbours_valid)
+        obs_c, obs_r, obs_valid, obs_now = self.obstacles(batch, neighbours, neighbours_valid)
         now_c, ego_r, _ = self.ego_circles(ego_plan[:, :1], batch)  # current frame
-        if obs_c.shape[2]:  # drop obstacles already overlapping the ego now (nothing to clear by delaying)
+        if obs_c.shape[2]:
+            # drop obstacles already overlapping the ego now and those whose centre is behind the ego's centre now
+            # (followers, vehicles overtaking): delaying clears neither
             overlap = _overlaps_now(now_c[:, 0], ego_r, obs_c[:, 0], obs_r)  # [B, J]
-            obs_valid = obs_valid & ~overlap[:, None, :]
+            head0 = _unit(ego_plan[:, 0, 2:4])  # [B, 2]
+            centre0 = ego_plan[:, 0, 0:2] + self.cfg.ego_rear_axle_to_center_m * head0
+            ahead = ((obs_now - centre0[:, None]) * head0[:, None]).sum(-1) > 0  # [B, J]
+            obs_valid = obs_valid & (ahead & ~overlap)[:, None, :]
+        speed = batch["agents_past"][:, 0, -1, AgentChannel.VX].clamp_min(0.0)  # [B] current ego speed [m/s]
+        margin = self.cfg.margin_m + self.cfg.headway_s * speed  # [B] longitudinal clearance [m]
         times = torch.arange(1, ego_plan.shape[1], dtype=ego_plan.dtype, device=ego_plan.device)
         times = times * self.features.future_dt_s  # [T]
         plan = ego_plan
         total = torch.zeros(ego_plan.shape[0], ego_plan.shape[1] - 1, dtype=ego_plan.dtype, device=ego_plan.device)
         for _ in range(self.cfg.iterations):
             ego_c, _, ego_h = self.ego_circles(plan[:, :tc + 1], batch)
-            near = _near_path(ego_c, ego_r, obs_c, obs_r, obs_valid, self.cfg.margin_m)  # [J] any in the batch
+            near = _near_path(ego_c, ego_r, obs_c, obs_r, obs_valid, float(margin.max()))  # [J] any in the batch
             if not bool(near.any()):
                 break
             arc, _ = path_arclength(plan[..., 0:2])  # [B, 1 + T]
             bound, conflict = path_bounds(ego_c, ego_r, ego_h, arc[:, :tc + 1], obs_c[:, :, near], obs_r[:, near],
-                                          obs_valid[:, :, near], self.cfg.margin_m)
+                                          obs_valid[:, :, near], margin)
             if not bool(conflict.any()):
                 break
             bound = torch.where(conflict[:, None, :], bound, torch.full_like(bound, float("inf"))).amin(-1)
