@@ -222,3 +222,16 @@ def test_constant_velocity_copy_of_the_decoded_neighbours() -> None:
     assert torch.equal(guidance().apply(plan, batch, nb, valid)[0], plan)  # the prediction alone: nothing ahead
     out, _ = guidance(constant_velocity_decoded=True).apply(plan, batch, nb, valid)
     assert float(out[0, :, 0].max()) == pytest.approx(12.951, abs=1e-3)  # its current velocity: stop behind it
+
+
+def test_a_constrained_plan_that_hardly_moves_becomes_an_exact_standstill() -> None:
+    batch, nb, valid = scene()
+    set_agent(batch, 1, x=7.35, y=0.0)  # its rear circle allows the ego 0.30 m before the 0.5 m clearance
+    nb[0, 0, :, 0] = 7.35
+    valid[0, 0] = True
+    plan = straight_plan(2.0)
+    plan[0, 1:, 1] = 0.05 * torch.sin(3.0 * TIMES[1:])  # stop-and-go plan with lateral position noise
+    out, _ = guidance(standstill_m=0.5).apply(plan, batch, nb, valid)
+    assert torch.equal(out[0, 1:], plan[0, :1].expand(T, 4))  # every frame = the current pose
+    moved, _ = guidance(standstill_m=0.0).apply(plan, batch, nb, valid)
+    assert 0.2 < float(moved[0, -1, 0]) < 0.4  # without it: creeps the 0.3 m

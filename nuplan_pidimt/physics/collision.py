@@ -28,6 +28,9 @@ VI). This module is that constraint, as a projection rather than a gradient step
    a constant deceleration from now until ``t_j`` and the same lag after it. The profile is the largest of these.
 4. **Re-timing.** The frame's new arc length is ``min_{j >= k}(s_j - delta_j)``, clamped at 0 (never backwards,
    never ahead of the network's own timing), and the pose is read off the plan's own path there (headings too).
+   A re-timed plan that moves less than ``standstill_m`` over its whole horizon becomes an exact standstill at
+   the current pose: the network's stop plans carry a few decimetres of position noise, on which the devkit's
+   LQR tracker estimates a small forward speed and creeps into the obstacle it was stopping for (measured).
 
 Steps 2-4 run ``iterations`` times. Frame 0 (the current state) never moves. Everything is in the current ego
 frame, physical units; no devkit types. Glossary: B batch, T future frames, J obstacles, C circles per box.
@@ -231,6 +234,8 @@ class CollisionGuidance:
             bound = torch.cat([bound, bound[:, -1:].expand(-1, plan.shape[1] - 1 - tc)], dim=1)  # [B, T]
             need = (arc[:, 1:] - bound).clamp_min(0.0)  # [B, T] delay at each frame
             new_s = retime(arc[:, 1:], delay_profile(need, times))  # [B, T]
+            standstill = new_s[:, -1:] < self.cfg.standstill_m  # [B, 1] hardly moves: stop exactly where it is
+            new_s = torch.where(standstill, torch.zeros_like(new_s), new_s)
             total = total + (arc[:, 1:] - new_s)
             pts, hdg = interpolate_path(plan[..., 0:2], plan[..., 2:4], new_s)
             plan = torch.cat([plan[:, :1], torch.cat([pts, hdg], dim=-1)], dim=1)
