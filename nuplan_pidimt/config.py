@@ -183,6 +183,7 @@ class CollisionGuidanceConfig:
     after_phnn: bool = True  # apply once more to the final plan (PHNN re-times the first S frames)
     iterations: int = 2  # projection passes per application (a delay on a curve moves the circles)
     standstill_m: float = 0.5  # [m] a re-timed plan moving less than this in total stops exactly at its pose
+    max_accel_mps2: Optional[float] = None  # [m/s^2] cap arc length at v0 t + a t^2 / 2 (None: no cap)
     circles_per_box: int = 3  # circles along each box's length
     ego_rear_axle_to_center_m: float = 1.461  # [m] plan poses are the rear axle; nuPlan's Pacifica
     constant_velocity_others: bool = True  # agents beyond the decoded ones move at their current velocity
@@ -194,6 +195,8 @@ class CollisionGuidanceConfig:
         _check(self.headway_s >= 0, f"CollisionGuidanceConfig.headway_s must be >= 0, got {self.headway_s}")
         _check(self.horizon_s > 0, f"CollisionGuidanceConfig.horizon_s must be > 0, got {self.horizon_s}")
         _check(self.standstill_m >= 0, f"CollisionGuidanceConfig.standstill_m must be >= 0, got {self.standstill_m}")
+        _check(self.max_accel_mps2 is None or self.max_accel_mps2 > 0,
+               f"CollisionGuidanceConfig.max_accel_mps2 must be > 0 or None, got {self.max_accel_mps2}")
         _check(self.iterations >= 1, f"CollisionGuidanceConfig.iterations must be >= 1, got {self.iterations}")
         _check(self.circles_per_box >= 1,
                f"CollisionGuidanceConfig.circles_per_box must be >= 1, got {self.circles_per_box}")

@@ -235,3 +235,16 @@ def test_a_constrained_plan_that_hardly_moves_becomes_an_exact_standstill() -> N
     assert torch.equal(out[0, 1:], plan[0, :1].expand(T, 4))  # every frame = the current pose
     moved, _ = guidance(standstill_m=0.0).apply(plan, batch, nb, valid)
     assert 0.2 < float(moved[0, -1, 0]) < 0.4  # without it: creeps the 0.3 m
+
+
+def test_acceleration_cap_from_the_current_speed() -> None:
+    batch, nb, valid = scene()
+    batch["agents_past"][0, 0, -1, AgentChannel.VX] = 2.0  # 2 m/s now
+    plan = torch.zeros(1, T + 1, 4)
+    plan[0, :, 0] = 2.0 * TIMES + 1.5 * TIMES ** 2  # the network: 3 m/s^2 from 2 m/s
+    plan[0, :, 2] = 1.0
+    out, delay = guidance(max_accel_mps2=2.0).apply(plan, batch, nb, valid)
+    assert torch.allclose(out[0, :, 0], 2.0 * TIMES + 1.0 * TIMES ** 2, atol=1e-4)  # 2 m/s^2 exactly
+    assert float(delay[0, -1]) == pytest.approx(0.5 * 8.0 ** 2, abs=1e-3)
+    gentle = straight_plan(2.0)  # already below the cap: untouched
+    assert torch.equal(guidance(max_accel_mps2=2.0).apply(gentle, batch, nb, valid)[0], gentle)

@@ -32,7 +32,9 @@ VI). This module is that constraint, as a projection rather than a gradient step
    the current pose: the network's stop plans carry a few decimetres of position noise, on which the devkit's
    LQR tracker estimates a small forward speed and creeps into the obstacle it was stopping for (measured).
 
-Steps 2-4 run ``iterations`` times. Frame 0 (the current state) never moves. Everything is in the current ego
+Steps 2-4 run ``iterations`` times. With ``max_accel_mps2`` the same re-timing then caps every frame's arc
+length at ``v0 t + a_max t^2 / 2`` (``v0`` the current speed), whether or not anything is in the way: the
+network's starts from standstill reach 3 m/s^2, above nuPlan's comfort bound of 2.4 m/s^2 (measured). Frame 0 (the current state) never moves. Everything is in the current ego
 frame, physical units; no devkit types. Glossary: B batch, T future frames, J obstacles, C circles per box.
 """
 from __future__ import annotations
@@ -239,6 +241,14 @@ class CollisionGuidance:
             total = total + (arc[:, 1:] - new_s)
             pts, hdg = interpolate_path(plan[..., 0:2], plan[..., 2:4], new_s)
             plan = torch.cat([plan[:, :1], torch.cat([pts, hdg], dim=-1)], dim=1)
+        if self.cfg.max_accel_mps2 is not None:  # acceleration envelope from the current speed
+            arc, _ = path_arclength(plan[..., 0:2])
+            cap = speed[:, None] * times + 0.5 * self.cfg.max_accel_mps2 * times * times  # [B, T]
+            if bool((arc[:, 1:] > cap).any()):
+                new_s = retime(arc[:, 1:], (arc[:, 1:] - cap).clamp_min(0.0))
+                total = total + (arc[:, 1:] - new_s)
+                pts, hdg = interpolate_path(plan[..., 0:2], plan[..., 2:4], new_s)
+                plan = torch.cat([plan[:, :1], torch.cat([pts, hdg], dim=-1)], dim=1)
         return plan, total
 
 
