@@ -168,7 +168,8 @@ class SamplerConfig:
 class CollisionGuidanceConfig:
     """Collision-avoidance constraint on the sampled ego plan (:mod:`nuplan_pidimt.physics.collision`).
 
-    A run-time sampler option, not part of the network: the checkpoint does not carry it. Every obstacle is a row
+    A run-time sampler option, not part of the network: the checkpoint does not carry it. The defaults are the
+    values measured best on the synthetic val split (README "Results"); ``planner=pidimt`` turns it on. Every obstacle is a row
     of circles (the ego box and each agent / static box), and a plan frame in conflict with an obstacle ahead of
     it is delayed along the plan's own path by the exact distance that clears it; the delays are spread back to
     the current time as a constant-deceleration profile and carried forward, so the path is kept and only the
@@ -176,18 +177,19 @@ class CollisionGuidanceConfig:
     """
 
     enabled: bool = False
-    margin_m: float = 0.5  # [m] longitudinal clearance added to the sum of the two circles' radii
+    margin_m: float = 1.0  # [m] longitudinal clearance added to the sum of the two circles' radii
     headway_s: float = 0.0  # [s] plus this time at the ego's current speed (IDM's v * T term)
     horizon_s: float = 5.0  # [s] plan frames up to this time are checked
     in_solver: bool = True  # apply to every data prediction of the solver (the network denoises the delayed plan)
     after_phnn: bool = True  # apply once more to the final plan (PHNN re-times the first S frames)
     iterations: int = 2  # projection passes per application (a delay on a curve moves the circles)
     standstill_m: float = 0.5  # [m] a re-timed plan moving less than this in total stops exactly at its pose
-    max_accel_mps2: Optional[float] = None  # [m/s^2] cap arc length at v0 t + a t^2 / 2 (None: no cap)
+    delay_exponent: float = 2.0  # delay D at t_j is spread as D (t / t_j)^p: 2 constant deceleration, 3 constant jerk
+    max_accel_mps2: Optional[float] = 2.0  # [m/s^2] cap arc length at v0 t + a t^2 / 2 (None: no cap)
     circles_per_box: int = 3  # circles along each box's length
     ego_rear_axle_to_center_m: float = 1.461  # [m] plan poses are the rear axle; nuPlan's Pacifica
     constant_velocity_others: bool = True  # agents beyond the decoded ones move at their current velocity
-    constant_velocity_decoded: bool = False  # the decoded neighbours also get a constant-velocity copy
+    constant_velocity_decoded: bool = True  # the decoded neighbours also get a constant-velocity copy
     static_objects: bool = True  # static objects are obstacles too
 
     def __post_init__(self) -> None:
@@ -197,6 +199,8 @@ class CollisionGuidanceConfig:
         _check(self.standstill_m >= 0, f"CollisionGuidanceConfig.standstill_m must be >= 0, got {self.standstill_m}")
         _check(self.max_accel_mps2 is None or self.max_accel_mps2 > 0,
                f"CollisionGuidanceConfig.max_accel_mps2 must be > 0 or None, got {self.max_accel_mps2}")
+        _check(self.delay_exponent >= 1,
+               f"CollisionGuidanceConfig.delay_exponent must be >= 1, got {self.delay_exponent}")
         _check(self.iterations >= 1, f"CollisionGuidanceConfig.iterations must be >= 1, got {self.iterations}")
         _check(self.circles_per_box >= 1,
                f"CollisionGuidanceConfig.circles_per_box must be >= 1, got {self.circles_per_box}")

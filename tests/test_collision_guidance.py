@@ -52,7 +52,11 @@ def straight_plan(speed_mps: float) -> torch.Tensor:
 
 
 def guidance(**kw) -> CollisionGuidance:
-    return CollisionGuidance(CollisionGuidanceConfig(enabled=True, **kw), FEAT)
+    """The constraint alone, with the hand-computed answers' settings unless given: 0.5 m margin, no acceleration
+    cap, the decoded neighbours as predicted only."""
+    base = dict(margin_m=0.5, max_accel_mps2=None, constant_velocity_decoded=False)
+    base.update(kw)
+    return CollisionGuidance(CollisionGuidanceConfig(enabled=True, **base), FEAT)
 
 
 def test_stops_behind_a_stationary_lead_at_the_hand_computed_point() -> None:
@@ -142,6 +146,8 @@ def test_delay_profile_and_retime_by_hand() -> None:
     times = torch.tensor([1.0, 2.0, 4.0])
     d = delay_profile(torch.tensor([[0.0, 4.0, 0.0]]), times)  # 4 m of delay needed at 2 s
     assert torch.allclose(d, torch.tensor([[1.0, 4.0, 4.0]]))  # (1/2)^2 * 4 before, carried after
+    d3 = delay_profile(torch.tensor([[0.0, 8.0, 0.0]]), times, exponent=3.0)  # constant jerk: (1/2)^3 * 8 = 1
+    assert torch.allclose(d3, torch.tensor([[1.0, 8.0, 8.0]]))
     s = retime(torch.tensor([[1.0, 2.0, 3.0]]), torch.tensor([[0.0, 1.5, 0.5]]))
     assert torch.allclose(s, torch.tensor([[0.5, 0.5, 2.5]]))  # min over later targets: 1, 0.5, 2.5
     assert torch.allclose(retime(torch.tensor([[1.0, 2.0]]), torch.tensor([[3.0, 3.0]])), torch.zeros(1, 2))
@@ -152,6 +158,8 @@ def test_config_is_validated() -> None:
         CollisionGuidanceConfig(margin_m=-1.0)
     with pytest.raises(ValueError, match="iterations"):
         CollisionGuidanceConfig(iterations=0)
+    with pytest.raises(ValueError, match="delay_exponent"):
+        CollisionGuidanceConfig(delay_exponent=0.5)
     with pytest.raises(ValueError, match="CollisionGuidanceConfig"):
         CollisionGuidance({"enabled": True}, FEAT)  # type: ignore[arg-type]
 
@@ -193,7 +201,7 @@ def test_sample_plans_applies_it_in_the_solver_and_after_phnn() -> None:
     batch["agents_past"][:, 1:] = 0.0
     batch["agents_past_mask"][:, 1:] = False
     batch["static_objects_mask"][:] = False
-    g = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0), TINY)
+    g = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0, max_accel_mps2=None), TINY)
     off = sample_plans(model, batch, steps=3)
     on = sample_plans(model, batch, steps=3, collision=g)
     assert torch.equal(on.ego, off.ego)  # nothing in the way: bit-identical
@@ -209,7 +217,8 @@ def test_sample_plans_applies_it_in_the_solver_and_after_phnn() -> None:
     front = OFFSET + EGO_L / 2
     assert float(on.ego[..., 0].max()) <= 9.0 - 0.25 - front + 1e-4
     assert float(off.ego[..., 0].max()) > 9.0
-    only_solver = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0, after_phnn=False), TINY)
+    only_solver = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0, max_accel_mps2=None,
+                                                            after_phnn=False), TINY)
     assert sample_plans(model, batch, steps=3, collision=only_solver).collision_delay is None
 
 

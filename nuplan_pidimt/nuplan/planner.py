@@ -69,8 +69,9 @@ class PiDiMTPlannerConfig:
     smoothing_window: int = 3  # [steps] moving average over finite-difference velocities / accelerations
     route_search_depth: int = 8  # [edges] route correction BFS limit
     num_threads: Optional[int] = None  # torch intra-op threads (None: leave torch's setting alone)
-    # collision constraint on the sampled plan (CollisionGuidanceConfig fields; None / enabled: false -> off)
-    collision_guidance: Optional[Dict[str, Any]] = None
+    # collision constraint on the sampled plan: CollisionGuidanceConfig fields over its defaults (on by default;
+    # None or enabled: false -> off)
+    collision_guidance: Optional[Dict[str, Any]] = field(default_factory=lambda: {"enabled": True})
 
     def __post_init__(self) -> None:
         self.collision_config()  # a wrong key or value fails here, before any simulation starts

@@ -24,8 +24,9 @@ VI). This module is that constraint, as a projection rather than a gradient step
    as are pose pairs where the obstacle is behind or beside the ego circle; an obstacle already overlapping the ego box
    at the current frame (no margin) is skipped entirely, since no delay clears it and honouring it would stop
    the car for good. The delay needed at frame ``k`` is ``D_k = max(0, s_k - bound_k)``.
-3. **Delay profile.** A delay ``D_j`` at time ``t_j`` becomes ``D_j min(1, (t_k / t_j)^2)`` at every frame ``k``:
-   a constant deceleration from now until ``t_j`` and the same lag after it. The profile is the largest of these.
+3. **Delay profile.** A delay ``D_j`` at time ``t_j`` becomes ``D_j min(1, (t_k / t_j)^p)`` at every frame ``k``
+   (``p = delay_exponent``; 2: a constant deceleration from now until ``t_j``, 3: a constant jerk, braking that
+   starts from zero deceleration) and the same lag after it. The profile is the largest of these.
 4. **Re-timing.** The frame's new arc length is ``min_{j >= k}(s_j - delta_j)``, clamped at 0 (never backwards,
    never ahead of the network's own timing), and the pose is read off the plan's own path there (headings too).
    A re-timed plan that moves less than ``standstill_m`` over its whole horizon becomes an exact standstill at
@@ -100,9 +101,10 @@ def path_bounds(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_
     return bound, conflict
 
 
-def delay_profile(delay: Tensor, times_s: Tensor) -> Tensor:
-    """Step 3: ``delta_k = max_j D_j min(1, (t_k / t_j)^2)``. :param delay: [B, T]. :param times_s: [T] > 0."""
-    ratio = (times_s[:, None] / times_s[None, :]).clamp_max(1.0) ** 2  # [T_k, T_j]
+def delay_profile(delay: Tensor, times_s: Tensor, exponent: float = 2.0) -> Tensor:
+    """Step 3: ``delta_k = max_j D_j min(1, (t_k / t_j)^p)``, ``p = exponent`` (2: constant deceleration from now,
+    3: constant jerk, braking that starts at zero deceleration). :param delay: [B, T]. :param times_s: [T] > 0."""
+    ratio = (times_s[:, None] / times_s[None, :]).clamp_max(1.0) ** exponent  # [T_k, T_j]
     return (delay[:, None, :] * ratio[None]).amax(-1)  # [B, T]
 
 
@@ -235,7 +237,7 @@ class CollisionGuidance:
             # beyond the checked horizon the obstacles are held where they were at its last frame
             bound = torch.cat([bound, bound[:, -1:].expand(-1, plan.shape[1] - 1 - tc)], dim=1)  # [B, T]
             need = (arc[:, 1:] - bound).clamp_min(0.0)  # [B, T] delay at each frame
-            new_s = retime(arc[:, 1:], delay_profile(need, times))  # [B, T]
+            new_s = retime(arc[:, 1:], delay_profile(need, times, self.cfg.delay_exponent))  # [B, T]
             standstill = new_s[:, -1:] < self.cfg.standstill_m  # [B, 1] hardly moves: stop exactly where it is
             new_s = torch.where(standstill, torch.zeros_like(new_s), new_s)
             total = total + (arc[:, 1:] - new_s)

@@ -17,5 +17,7 @@ pidimt:
   smoothing_window: 3        # [steps] moving average of the finite-difference velocities / accelerations
   route_search_depth: 8      # [roadblock edges] route correction BFS limit (off-route start, gaps)
   num_threads: null          # torch intra-op CPU threads; null -> torch's default
-  collision_guidance: null   # collision constraint on the sampled plan (CollisionGuidanceConfig fields), e.g.
-                             # {enabled: true, margin_m: 0.5}; null -> off
+  collision_guidance:         # collision constraint on the sampled plan (nuplan_pidimt.physics.collision): delay
+    enabled: true             # along the plan's own path until it clears what it runs into. Fields of
+                              # CollisionGuidanceConfig override its defaults (margin_m: 1.0, max_accel_mps2: 2.0,
+                              # ...); null or enabled: false -> the network's plan as sampled (README "Results")
