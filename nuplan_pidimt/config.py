@@ -169,11 +169,11 @@ class CollisionGuidanceConfig:
     """Collision-avoidance constraint on the sampled ego plan (:mod:`nuplan_pidimt.physics.collision`).
 
     A run-time sampler option, not part of the network: the checkpoint does not carry it. The defaults are the
-    values measured best on the synthetic val split (README "Results"); ``planner=pidimt`` turns it on. Every obstacle is a row
-    of circles (the ego box and each agent / static box), and a plan frame in conflict with an obstacle ahead of
-    it is delayed along the plan's own path by the exact distance that clears it; the delays are spread back to
-    the current time as a constant-deceleration profile and carried forward, so the path is kept and only the
-    timing changes (never faster than the network's plan, never backwards).
+    values measured best on the synthetic val split (README "Results"); ``planner=pidimt`` turns it on. Every
+    obstacle is a row of circles (the ego box and each agent / static box), and a plan frame in conflict with an
+    obstacle ahead of it is delayed along the plan's own path by the exact distance that clears it; the delays are
+    spread back to the current time as a constant-deceleration profile and carried forward, so the path is kept and
+    only the timing changes (never faster than the network's plan, never backwards).
     """
 
     enabled: bool = False

@@ -35,8 +35,9 @@ VI). This module is that constraint, as a projection rather than a gradient step
 
 Steps 2-4 run ``iterations`` times. With ``max_accel_mps2`` the same re-timing then caps every frame's arc
 length at ``v0 t + a_max t^2 / 2`` (``v0`` the current speed), whether or not anything is in the way: the
-network's starts from standstill reach 3 m/s^2, above nuPlan's comfort bound of 2.4 m/s^2 (measured). Frame 0 (the current state) never moves. Everything is in the current ego
-frame, physical units; no devkit types. Glossary: B batch, T future frames, J obstacles, C circles per box.
+network's starts from standstill reach 3 m/s^2, above nuPlan's comfort bound of 2.4 m/s^2 (measured). Frame 0
+(the current state) never moves. Everything is in the current ego frame, physical units; no devkit types.
+Glossary: B batch, T future frames, J obstacles, C circles per box.
 """
 from __future__ import annotations
 
@@ -175,8 +176,9 @@ class CollisionGuidance:
             valids.append(st_mask[:, :, None].expand(-1, -1, tc))
         if not centres:
             empty = torch.zeros((b, tc, 0, cfg.circles_per_box, 2), dtype=dtype, device=past.device)
-            return empty, torch.zeros((b, 0), dtype=dtype, device=past.device), torch.zeros(
-                (b, tc, 0), dtype=torch.bool, device=past.device), torch.zeros((b, 0, 2), dtype=dtype, device=past.device)
+            none = torch.zeros((b, 0), dtype=dtype, device=past.device)
+            return (empty, none, torch.zeros((b, tc, 0), dtype=torch.bool, device=past.device),
+                    torch.zeros((b, 0, 2), dtype=dtype, device=past.device))
         centre = torch.cat(centres, dim=1)  # [B, J, Tc, 2]
         head = torch.cat(heads, dim=1)
         width, length = torch.cat(widths, dim=1), torch.cat(lengths, dim=1)  # [B, J]
@@ -241,17 +243,21 @@ class CollisionGuidance:
             standstill = new_s[:, -1:] < self.cfg.standstill_m  # [B, 1] hardly moves: stop exactly where it is
             new_s = torch.where(standstill, torch.zeros_like(new_s), new_s)
             total = total + (arc[:, 1:] - new_s)
-            pts, hdg = interpolate_path(plan[..., 0:2], plan[..., 2:4], new_s)
-            plan = torch.cat([plan[:, :1], torch.cat([pts, hdg], dim=-1)], dim=1)
+            plan = _on_path(plan, new_s)
         if self.cfg.max_accel_mps2 is not None:  # acceleration envelope from the current speed
             arc, _ = path_arclength(plan[..., 0:2])
             cap = speed[:, None] * times + 0.5 * self.cfg.max_accel_mps2 * times * times  # [B, T]
             if bool((arc[:, 1:] > cap).any()):
                 new_s = retime(arc[:, 1:], (arc[:, 1:] - cap).clamp_min(0.0))
                 total = total + (arc[:, 1:] - new_s)
-                pts, hdg = interpolate_path(plan[..., 0:2], plan[..., 2:4], new_s)
-                plan = torch.cat([plan[:, :1], torch.cat([pts, hdg], dim=-1)], dim=1)
+                plan = _on_path(plan, new_s)
         return plan, total
+
+
+def _on_path(plan: Tensor, arc_s: Tensor) -> Tensor:
+    """[B, 1 + T, 4] plan whose future frames sit at arc lengths ``arc_s`` [B, T] of its own path (frame 0 kept)."""
+    pts, hdg = interpolate_path(plan[..., 0:2], plan[..., 2:4], arc_s)
+    return torch.cat([plan[:, :1], torch.cat([pts, hdg], dim=-1)], dim=1)
 
 
 def _near_path(ego_c: Tensor, ego_r: Tensor, obs_c: Tensor, obs_r: Tensor, obs_valid: Tensor,
