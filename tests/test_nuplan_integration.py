@@ -183,6 +183,24 @@ def test_planner_pidimt_resolves_through_the_plugin():
     assert isinstance(planner, PiDiMTPlanner) and planner._cfg.solver_steps == 3 and planner._model is None
 
 
+@pytest.mark.parametrize("overrides, expected", [
+    ([], {"enabled": True, "margin_m": 1.0, "max_accel_mps2": 2.0, "in_solver": True}),
+    (["planner.pidimt.collision_guidance=null"], None),
+    (["+planner.pidimt.collision_guidance.in_solver=false"], {"in_solver": False, "margin_m": 1.0}),
+    (["+planner.pidimt.collision_guidance.max_accel_mps2=null", "+planner.pidimt.collision_guidance.margin_m=0.5"],
+     {"max_accel_mps2": None, "margin_m": 0.5})])
+def test_collision_constraint_overrides_as_the_readme_gives_them(overrides, expected):
+    cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt"] + overrides)
+    got = instantiate(cfg.planner.pidimt)._cfg.collision_config()
+    if expected is None:
+        assert got is None
+    else:
+        assert all(getattr(got, k) == v for k, v in expected.items()), got
+    refine = instantiate(_compose(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt_refine"])
+                         .planner.pidimt_refine)
+    assert refine._cfg.collision_config() is None  # the refinement was measured without it
+
+
 @pytest.mark.parametrize("mode, planner_name", [
     ("closed_loop_nonreactive_agents", "pidimt"), ("closed_loop_reactive_agents", "pidimt"),
     ("closed_loop_nonreactive_agents", "pidimt_refine"), ("closed_loop_reactive_agents", "pdm_style_refine_only")])
