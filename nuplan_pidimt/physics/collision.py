@@ -31,7 +31,8 @@ VI). This module is that constraint, as a projection rather than a gradient step
    never ahead of the network's own timing), and the pose is read off the plan's own path there (headings too).
    A re-timed plan that moves less than ``standstill_m`` over its whole horizon becomes an exact standstill at
    the current pose: the network's stop plans carry a few decimetres of position noise, on which the devkit's
-   LQR tracker estimates a small forward speed and creeps into the obstacle it was stopping for (measured).
+   LQR tracker estimates a small forward speed and creeps toward the obstacle it was stopping for (seen in a
+   step-by-step trace; with the shipped settings it changed no score on the val split, README "Results").
 
 Steps 2-4 run ``iterations`` times. With ``max_accel_mps2`` the same re-timing then caps every frame's arc
 length at ``v0 t + a_max t^2 / 2`` (``v0`` the current speed), whether or not anything is in the way: the
