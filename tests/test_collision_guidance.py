@@ -257,3 +257,27 @@ def test_acceleration_cap_from_the_current_speed() -> None:
     assert float(delay[0, -1]) == pytest.approx(0.5 * 8.0 ** 2, abs=1e-3)
     gentle = straight_plan(2.0)  # already below the cap: untouched
     assert torch.equal(guidance(max_accel_mps2=2.0).apply(gentle, batch, nb, valid)[0], gentle)
+
+
+def test_near_path_prefilter_changes_nothing(monkeypatch) -> None:
+    """The cheap pre-filter only skips obstacles that cannot block the path: same plans as checking them all."""
+    import nuplan_pidimt.physics.collision as collision
+
+    gen = torch.Generator().manual_seed(0)
+    g = guidance(margin_m=1.0, horizon_s=8.0)
+    for _ in range(20):
+        batch, nb, valid = scene()
+        for i in range(1, FEAT.num_agents):  # decoded and constant-velocity agents scattered ahead, some moving
+            x, y = float(torch.rand(1, generator=gen)) * 80.0, float(torch.randn(1, generator=gen)) * 4.0
+            vx, vy = float(torch.randn(1, generator=gen)) * 3.0, float(torch.randn(1, generator=gen))
+            set_agent(batch, i, x=x, y=y, vx=vx, vy=vy)
+            if i <= FEAT.num_predicted_neighbors:
+                nb[0, i - 1, :, 0], nb[0, i - 1, :, 1] = x + vx * TIMES, y + vy * TIMES
+                valid[0, i - 1] = True
+        plan = straight_plan(float(torch.rand(1, generator=gen)) * 12.0)
+        fast, _ = g.apply(plan, batch, nb, valid)
+        with monkeypatch.context() as m:
+            m.setattr(collision, "_near_path", lambda ego_c, ego_r, obs_c, *a, **k: torch.ones(
+                obs_c.shape[2], dtype=torch.bool))
+            full, _ = g.apply(plan, batch, nb, valid)
+        assert torch.equal(fast, full)

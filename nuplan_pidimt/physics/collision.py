@@ -226,11 +226,11 @@ class CollisionGuidance:
         times = times * self.features.future_dt_s  # [T]
         plan = ego_plan
         total = torch.zeros(ego_plan.shape[0], ego_plan.shape[1] - 1, dtype=ego_plan.dtype, device=ego_plan.device)
-        for _ in range(self.cfg.iterations):
+        # obstacles that may block the path: computed once, since the re-timed plans stay on this path
+        ego_c, _, _ = self.ego_circles(plan[:, :tc + 1], batch)
+        near = _near_path(ego_c, ego_r, obs_c, obs_r, obs_valid, float(margin.max()))  # [J] any in the batch
+        for _ in range(self.cfg.iterations if bool(near.any()) else 0):
             ego_c, _, ego_h = self.ego_circles(plan[:, :tc + 1], batch)
-            near = _near_path(ego_c, ego_r, obs_c, obs_r, obs_valid, float(margin.max()))  # [J] any in the batch
-            if not bool(near.any()):
-                break
             arc, _ = path_arclength(plan[..., 0:2])  # [B, 1 + T]
             bound, conflict = path_bounds(ego_c, ego_r, ego_h, arc[:, :tc + 1], obs_c[:, :, near], obs_r[:, near],
                                           obs_valid[:, :, near], margin)
@@ -261,19 +261,27 @@ def _on_path(plan: Tensor, arc_s: Tensor) -> Tensor:
     return torch.cat([plan[:, :1], torch.cat([pts, hdg], dim=-1)], dim=1)
 
 
-def _near_path(ego_c: Tensor, ego_r: Tensor, obs_c: Tensor, obs_r: Tensor, obs_valid: Tensor,
-               margin_m: float) -> Tensor:
-    """[J] True for obstacles whose circles come within reach of any path pose at any checked time (a cheap
-    pre-filter of :func:`path_bounds`: box centres against the bounding radius of each box's circles).
+def _near_path(ego_c: Tensor, ego_r: Tensor, obs_c: Tensor, obs_r: Tensor, obs_valid: Tensor, margin_m: float,
+               stride: int = 2) -> Tensor:
+    """[J] True for obstacles whose circles may come within reach of a path pose at a checked time: a cheap,
+    conservative pre-filter of :func:`path_bounds`.
+
+    Box centres are compared against the bounding radius of each box's circles, on every ``stride``-th path pose
+    and obstacle time; the pads (how far any pose or time is from its strided representative) keep it
+    conservative: an obstacle it drops cannot block any pose.
 
     :param ego_c: [B, F, Ce, 2]. :param obs_c: [B, K, J, Co, 2]. :param obs_valid: [B, K, J].
     """
     ego_mid, obs_mid = ego_c.mean(-2), obs_c.mean(-2)  # [B, F, 2], [B, K, J, 2]
     ego_span = (ego_c - ego_mid.unsqueeze(-2)).norm(dim=-1).amax(-1).amax(-1) + ego_r  # [B]
     obs_span = (obs_c - obs_mid.unsqueeze(-2)).norm(dim=-1).amax(-1).amax(1) + obs_r  # [B, J]
-    d = (ego_mid[:, None, :, None] - obs_mid[:, :, None]).norm(dim=-1).amin(2)  # [B, K, J] over path poses
-    near = (d < (ego_span[:, None, None] + obs_span[:, None] + margin_m)) & obs_valid
-    return near.any(1).any(0)
+    rep_f = (torch.arange(ego_mid.shape[1], device=ego_c.device) // stride) * stride
+    rep_k = (torch.arange(obs_mid.shape[1], device=obs_c.device) // stride) * stride
+    ego_pad = (ego_mid - ego_mid[:, rep_f]).norm(dim=-1).amax(-1)  # [B]
+    obs_pad = (obs_mid - obs_mid[:, rep_k]).norm(dim=-1).amax(1)  # [B, J]
+    d = (ego_mid[:, None, ::stride, None] - obs_mid[:, ::stride, None]).norm(dim=-1).amin(2).amin(1)  # [B, J]
+    reach = ego_span[:, None] + ego_pad[:, None] + obs_span + obs_pad + margin_m
+    return ((d < reach) & obs_valid.any(1)).any(0)
 
 
 def _overlaps_now(ego_c: Tensor, ego_r: Tensor, obs_c: Tensor, obs_r: Tensor) -> Tensor:
