@@ -58,9 +58,13 @@ def _set_threads(threads: Optional[int]) -> int:
 
 
 def bench_model(preset: str, steps: int, threads: Optional[int] = None, repeats: int = 20, warmup: int = 3,
-                seed: int = 0, order: Optional[int] = None, use_phnn: Optional[bool] = None) -> Dict[str, object]:
-    """One planning call's latency; see the module docstring."""
+                seed: int = 0, order: Optional[int] = None, use_phnn: Optional[bool] = None,
+                collision: bool = False) -> Dict[str, object]:
+    """One planning call's latency; see the module docstring. ``collision``: with the collision constraint
+    (``CollisionGuidanceConfig`` defaults, as ``planner=pidimt`` runs it) on the random scene."""
+    from nuplan_pidimt.config import CollisionGuidanceConfig
     from nuplan_pidimt.inference import sample_plans
+    from nuplan_pidimt.physics.collision import CollisionGuidance
     from nuplan_pidimt.model.pidimt import PiDiMT
     from nuplan_pidimt.schema import random_batch
 
@@ -73,15 +77,17 @@ def bench_model(preset: str, steps: int, threads: Optional[int] = None, repeats:
     batch = random_batch(cfg.features, batch_size=1, generator=torch.Generator().manual_seed(seed),
                          with_targets=False)
     gen = torch.Generator().manual_seed(seed + 1)
+    guard = CollisionGuidance(CollisionGuidanceConfig(enabled=True), cfg.features) if collision else None
 
     def call() -> object:
-        return sample_plans(model, batch, steps=steps, generator=gen, order=order, use_phnn=use_phnn)
+        return sample_plans(model, batch, steps=steps, generator=gen, order=order, use_phnn=use_phnn,
+                            collision=guard)
 
     with torch.no_grad():
         timing = _timeit(call, repeats, warmup)
     return {"preset": preset, "params": sum(p.numel() for p in model.parameters()), "steps": steps,
             "threads": n_threads, **timing, "repeats": repeats,
-            "phnn": model.phnn is not None and use_phnn is not False,
+            "phnn": model.phnn is not None and use_phnn is not False, "collision": collision,
             "order": cfg.sampler.order if order is None else order, "torch": torch.__version__}
 
 
@@ -149,6 +155,8 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--seed", type=int, default=0)
     m.add_argument("--order", type=int, default=None, choices=(1, 2, 3), help="DPM-Solver++ order (default: preset)")
     m.add_argument("--no-phnn", action="store_true", help="skip PHNN guidance (to measure its cost)")
+    m.add_argument("--collision", action="store_true",
+                   help="with the collision constraint (CollisionGuidanceConfig defaults, as planner=pidimt)")
     s = sub.add_parser("scan", help="speed of the Mamba selective-scan back-ends")
     s.add_argument("--preset", default="base", choices=sorted(PRESETS))
     s.add_argument("--batch", type=int, default=1)
@@ -163,7 +171,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     try:
         if args.what == "model":
             print(json.dumps(bench_model(args.preset, args.steps, args.threads, args.repeats, args.warmup,
-                                         args.seed, args.order, False if args.no_phnn else None)), flush=True)
+                                         args.seed, args.order, False if args.no_phnn else None,
+                                         args.collision)), flush=True)
         else:
             for line in bench_scan(args.preset, args.batch, args.threads, args.repeats, args.warmup):
                 print(json.dumps(line), flush=True)

@@ -18,6 +18,10 @@ def test_bench_model_prints_one_json_line(capsys: pytest.CaptureFixture) -> None
         assert key in rec, key
     assert rec["preset"] == "small" and rec["steps"] == 2 and rec["phnn"] is True
     assert rec["params"] > 100_000 and 0 < rec["median_ms"] <= rec["p90_ms"]
+    assert rec["collision"] is False
+    assert bench.main(["model", "--preset", "small", "--steps", "2", "--repeats", "2", "--warmup", "1",
+                       "--collision"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["collision"] is True
 
 
 def test_bench_scan_lines_through_the_cli(capsys: pytest.CaptureFixture) -> None:
