@@ -244,6 +244,13 @@ def test_a_constrained_plan_that_hardly_moves_becomes_an_exact_standstill() -> N
     assert torch.equal(out[0, 1:], plan[0, :1].expand(T, 4))  # every frame = the current pose
     moved, _ = guidance(standstill_m=0.0).apply(plan, batch, nb, valid)
     assert 0.2 < float(moved[0, -1, 0]) < 0.4  # without it: creeps the 0.3 m
+    # in a batch, only the constrained sample is snapped: a slow plan with nothing in the way is left as it is
+    slow = straight_plan(0.05)
+    two = {k: torch.cat([v, v]) for k, v in batch.items()}
+    two["agents_past_mask"][1, 1:] = False  # sample 1: no neighbour
+    out2, _ = guidance(standstill_m=0.5).apply(torch.cat([plan, slow]), two, torch.cat([nb, nb]),
+                                                torch.cat([valid, torch.zeros_like(valid)]))
+    assert torch.equal(out2[0, 1:], plan[0, :1].expand(T, 4)) and torch.equal(out2[1], slow[0])
 
 
 def test_acceleration_cap_from_the_current_speed() -> None:

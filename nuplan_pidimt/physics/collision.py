@@ -241,7 +241,8 @@ class CollisionGuidance:
             bound = torch.cat([bound, bound[:, -1:].expand(-1, plan.shape[1] - 1 - tc)], dim=1)  # [B, T]
             need = (arc[:, 1:] - bound).clamp_min(0.0)  # [B, T] delay at each frame
             new_s = retime(arc[:, 1:], delay_profile(need, times, self.cfg.delay_exponent))  # [B, T]
-            standstill = new_s[:, -1:] < self.cfg.standstill_m  # [B, 1] hardly moves: stop exactly where it is
+            # [B, 1] a constrained plan that hardly moves stops exactly where it is
+            standstill = (new_s[:, -1:] < self.cfg.standstill_m) & conflict.any(-1, keepdim=True)
             new_s = torch.where(standstill, torch.zeros_like(new_s), new_s)
             total = total + (arc[:, 1:] - new_s)
             plan = _on_path(plan, new_s)
