@@ -191,9 +191,14 @@ class CollisionGuidanceConfig:
     constant_velocity_others: bool = True  # agents beyond the decoded ones move at their current velocity
     constant_velocity_decoded: bool = True  # the decoded neighbours also get a constant-velocity copy
     static_objects: bool = True  # static objects are obstacles too
+    # obstacles left alone as behind the ego: "centre" (their centre behind the ego's centre now) or "rear"
+    # (entirely behind the ego's rear now: vehicles alongside count and can be yielded to when they cut in)
+    skip_behind: str = "centre"
 
     def __post_init__(self) -> None:
         _check(self.margin_m >= 0, f"CollisionGuidanceConfig.margin_m must be >= 0, got {self.margin_m}")
+        _check(self.skip_behind in ("centre", "rear"),
+               f"CollisionGuidanceConfig.skip_behind must be centre|rear, got {self.skip_behind!r}")
         _check(self.headway_s >= 0, f"CollisionGuidanceConfig.headway_s must be >= 0, got {self.headway_s}")
         _check(self.horizon_s > 0, f"CollisionGuidanceConfig.horizon_s must be > 0, got {self.horizon_s}")
         _check(self.standstill_m >= 0, f"CollisionGuidanceConfig.standstill_m must be >= 0, got {self.standstill_m}")

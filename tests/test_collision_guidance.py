@@ -288,3 +288,19 @@ def test_near_path_prefilter_changes_nothing(monkeypatch) -> None:
                 obs_c.shape[2], dtype=torch.bool))
             full, _ = g.apply(plan, batch, nb, valid)
         assert torch.equal(fast, full)
+
+
+def test_skip_behind_rear_yields_to_a_vehicle_alongside_that_cuts_in() -> None:
+    batch, nb, valid = scene()
+    set_agent(batch, 1, x=0.0, y=3.5, vx=12.0)  # alongside, its centre behind the ego's centre (1.461 m)
+    k = torch.clamp(TIMES / 2.0, max=1.0)
+    nb[0, 0, :, 0] = 12.0 * TIMES.clamp(max=2.0)  # predicted: cuts in over 2 s, then stops 24 m ahead
+    nb[0, 0, :, 1] = 3.5 * (1.0 - k)
+    valid[0, 0] = True
+    plan = straight_plan(10.0)
+    centre, _ = guidance(skip_behind="centre").apply(plan, batch, nb, valid)
+    assert torch.equal(centre, plan)  # left alone: its centre is behind ours now
+    rear, _ = guidance(skip_behind="rear").apply(plan, batch, nb, valid)
+    assert float(rear[0, -1, 0]) < 24.0 - 2.5 - 4.049  # yielded: stops behind where it stops
+    with pytest.raises(ValueError, match="skip_behind"):
+        CollisionGuidanceConfig(skip_behind="front")

@@ -20,7 +20,8 @@ VI). This module is that constraint, as a projection rather than a gradient step
    minimised over blocked poses and circle pairs. This bound is enforced only for obstacles the plan runs into
    (its own frame ``k`` is blocked at time ``k``), so a vehicle that crosses the path before or after the ego
    passes is left alone. Beyond ``horizon_s`` the bound of the last checked time holds. Obstacles whose centre is
-   behind the ego's centre now (followers, vehicles overtaking) cannot be cleared by delaying and are left alone,
+   behind the ego's centre now (followers, vehicles overtaking; ``skip_behind="rear"``: only those entirely
+   behind the ego's rear) cannot be cleared by delaying and are left alone,
    as are pose pairs where the obstacle is behind or beside the ego circle; an obstacle already overlapping the ego box
    at the current frame (no margin) is skipped entirely, since no delay clears it and honouring it would stop
    the car for good. The delay needed at frame ``k`` is ``D_k = max(0, s_k - bound_k)``.
@@ -211,6 +212,7 @@ class CollisionGuidance:
         """
         tc = self.num_frames
         obs_c, obs_r, obs_valid, obs_now = self.obstacles(batch, neighbours, neighbours_valid)
+        obs_half_len = 0.5 * (obs_c[:, 0, :, -1] - obs_c[:, 0, :, 0]).norm(dim=-1) + obs_r  # [B, J] half length
         now_c, ego_r, _ = self.ego_circles(ego_plan[:, :1], batch)  # current frame
         if obs_c.shape[2]:
             # drop obstacles already overlapping the ego now and those whose centre is behind the ego's centre now
@@ -218,7 +220,12 @@ class CollisionGuidance:
             overlap = _overlaps_now(now_c[:, 0], ego_r, obs_c[:, 0], obs_r)  # [B, J]
             head0 = _unit(ego_plan[:, 0, 2:4])  # [B, 2]
             centre0 = ego_plan[:, 0, 0:2] + self.cfg.ego_rear_axle_to_center_m * head0
-            ahead = ((obs_now - centre0[:, None]) * head0[:, None]).sum(-1) > 0  # [B, J]
+            along = ((obs_now - centre0[:, None]) * head0[:, None]).sum(-1)  # [B, J] obstacle centre ahead of ours
+            if self.cfg.skip_behind == "rear":  # only obstacles entirely behind the ego's rear
+                ego_half = 0.5 * batch["agents_past"][:, 0, -1, AgentChannel.LENGTH]  # [B]
+                ahead = along + obs_half_len > -ego_half[:, None]
+            else:
+                ahead = along > 0
             obs_valid = obs_valid & (ahead & ~overlap)[:, None, :]
         speed = batch["agents_past"][:, 0, -1, AgentChannel.VX].clamp_min(0.0)  # [B] current ego speed [m/s]
         margin = self.cfg.margin_m + self.cfg.headway_s * speed  # [B] longitudinal clearance [m]
