@@ -64,8 +64,8 @@ def bench_model(preset: str, steps: int, threads: Optional[int] = None, repeats:
     (``CollisionGuidanceConfig`` defaults, as ``planner=pidimt`` runs it) on the random scene."""
     from nuplan_pidimt.config import CollisionGuidanceConfig
     from nuplan_pidimt.inference import sample_plans
-    from nuplan_pidimt.physics.collision import CollisionGuidance
     from nuplan_pidimt.model.pidimt import PiDiMT
+    from nuplan_pidimt.physics.collision import CollisionGuidance
     from nuplan_pidimt.schema import random_batch
 
     if steps < 1 or repeats < 1 or warmup < 0:

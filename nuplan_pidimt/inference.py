@@ -103,13 +103,13 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
             ego, _ = collision.apply(phys[:, 0], batch, phys[:, 1:], ctx.agent_valid[:, 1:])
             return torch.cat([model.normalizer.normalize_state(ego).unsqueeze(1), x0[:, 1:]], dim=1)
 
-        use_data_fn = collision is not None and collision.cfg.enabled and collision.cfg.in_solver
+        constrained = collision is not None and collision.cfg.enabled
 
         # 3. DPM-Solver++
         solver = DPMSolverPP(VPSDE.from_config(cfg.diffusion), objective=cfg.diffusion.objective, order=order,
                              spacing=cfg.sampler.spacing)
         x0 = solver.sample(model_fn, x_t, steps=steps, correction_fn=clamp_current, denoise_to_zero=denoise_to_zero,
-                           data_fn=constrain if use_data_fn else None)
+                           data_fn=constrain if constrained and collision.cfg.in_solver else None)
         # 4. physical units
         plans = model.normalizer.denormalize_state(x0)  # [B, N, 1 + T, 4]
         plans = torch.cat([current.unsqueeze(2), plans[:, :, 1:]], dim=2)  # frame 0 bit-exact in physical units
@@ -121,7 +121,7 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
             plans = torch.cat([out.trajectory.unsqueeze(1), plans[:, 1:]], dim=1)
             a_est = out.a_est
         delay = None
-        if collision is not None and collision.cfg.enabled and collision.cfg.after_phnn:
+        if constrained and collision.cfg.after_phnn:
             ego, delay = collision.apply(plans[:, 0], batch, plans[:, 1:], ctx.agent_valid[:, 1:])
             plans = torch.cat([ego.unsqueeze(1), plans[:, 1:]], dim=1)
         # 6. poses, invalid rows zeroed

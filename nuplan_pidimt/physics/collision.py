@@ -49,7 +49,7 @@ import torch
 from torch import Tensor
 
 from nuplan_pidimt.config import CollisionGuidanceConfig, FeatureConfig
-from nuplan_pidimt.physics.phnn import interpolate_path, path_arclength
+from nuplan_pidimt.physics.phnn import interpolate_path, path_arclength, unit_vector
 from nuplan_pidimt.schema import AgentChannel, StaticChannel
 
 
@@ -151,7 +151,7 @@ class CollisionGuidance:
         if n_pred:
             fut = neighbours[:, :, 1:tc + 1]  # [B, Np, Tc, 4]
             centres.append(fut[..., 0:2])
-            heads.append(_unit(fut[..., 2:4]))
+            heads.append(unit_vector(fut[..., 2:4]))
             nows.append(neighbours[:, :, 0, 0:2])
             cur = past[:, 1:1 + n_pred, -1]
             widths.append(cur[..., AgentChannel.WIDTH])
@@ -164,7 +164,7 @@ class CollisionGuidance:
             xy = cur[..., None, 0:2] + t[None, None, :, None] * cur[..., None, AgentChannel.VX:AgentChannel.VY + 1]
             centres.append(xy)
             nows.append(cur[..., 0:2])
-            heads.append(_unit(cur[..., None, AgentChannel.COS:AgentChannel.SIN + 1]).expand(-1, -1, tc, -1))
+            heads.append(unit_vector(cur[..., None, AgentChannel.COS:AgentChannel.SIN + 1]).expand(-1, -1, tc, -1))
             widths.append(cur[..., AgentChannel.WIDTH])
             lengths.append(cur[..., AgentChannel.LENGTH])
             valids.append(past_mask[:, first_cv:, -1, None].expand(-1, -1, tc))
@@ -172,7 +172,7 @@ class CollisionGuidance:
             st, st_mask = batch["static_objects"], batch["static_objects_mask"]  # [B, S, 10], [B, S]
             centres.append(st[..., None, 0:2].expand(-1, -1, tc, -1))
             nows.append(st[..., 0:2])
-            heads.append(_unit(st[..., None, StaticChannel.COS:StaticChannel.SIN + 1]).expand(-1, -1, tc, -1))
+            heads.append(unit_vector(st[..., None, StaticChannel.COS:StaticChannel.SIN + 1]).expand(-1, -1, tc, -1))
             widths.append(st[..., StaticChannel.WIDTH])
             lengths.append(st[..., StaticChannel.LENGTH])
             valids.append(st_mask[:, :, None].expand(-1, -1, tc))
@@ -193,7 +193,7 @@ class CollisionGuidance:
     def ego_circles(self, plan: Tensor, batch: Mapping[str, Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
         """Ego circles of plan frames: (centres [B, F, C, 2], radius [B], unit heading [B, F, 2])."""
         ego = batch["agents_past"][:, 0, -1]  # [B, 11]
-        head = _unit(plan[..., 2:4])
+        head = unit_vector(plan[..., 2:4])
         centre = plan[..., 0:2] + self.cfg.ego_rear_axle_to_center_m * head
         width, length = ego[:, AgentChannel.WIDTH], ego[:, AgentChannel.LENGTH]  # [B]
         f = plan.shape[1]
@@ -212,18 +212,18 @@ class CollisionGuidance:
         """
         tc = self.num_frames
         obs_c, obs_r, obs_valid, obs_now = self.obstacles(batch, neighbours, neighbours_valid)
-        obs_half_len = 0.5 * (obs_c[:, 0, :, -1] - obs_c[:, 0, :, 0]).norm(dim=-1) + obs_r  # [B, J] half length
         now_c, ego_r, _ = self.ego_circles(ego_plan[:, :1], batch)  # current frame
         if obs_c.shape[2]:
             # drop obstacles already overlapping the ego now and those whose centre is behind the ego's centre now
             # (followers, vehicles overtaking): delaying clears neither
             overlap = _overlaps_now(now_c[:, 0], ego_r, obs_c[:, 0], obs_r)  # [B, J]
-            head0 = _unit(ego_plan[:, 0, 2:4])  # [B, 2]
+            head0 = unit_vector(ego_plan[:, 0, 2:4])  # [B, 2]
             centre0 = ego_plan[:, 0, 0:2] + self.cfg.ego_rear_axle_to_center_m * head0
             along = ((obs_now - centre0[:, None]) * head0[:, None]).sum(-1)  # [B, J] obstacle centre ahead of ours
             if self.cfg.skip_behind == "rear":  # only obstacles entirely behind the ego's rear
                 ego_half = 0.5 * batch["agents_past"][:, 0, -1, AgentChannel.LENGTH]  # [B]
-                ahead = along + obs_half_len > -ego_half[:, None]
+                obs_half = 0.5 * (obs_c[:, 0, :, -1] - obs_c[:, 0, :, 0]).norm(dim=-1) + obs_r  # [B, J] half length
+                ahead = along + obs_half > -ego_half[:, None]
             else:
                 ahead = along > 0
             obs_valid = obs_valid & (ahead & ~overlap)[:, None, :]
@@ -234,10 +234,11 @@ class CollisionGuidance:
         plan = ego_plan
         total = torch.zeros(ego_plan.shape[0], ego_plan.shape[1] - 1, dtype=ego_plan.dtype, device=ego_plan.device)
         # obstacles that may block the path: computed once, since the re-timed plans stay on this path
-        ego_c, _, _ = self.ego_circles(plan[:, :tc + 1], batch)
+        ego_c, _, ego_h = self.ego_circles(plan[:, :tc + 1], batch)
         near = _near_path(ego_c, ego_r, obs_c, obs_r, obs_valid, float(margin.max()))  # [J] any in the batch
-        for _ in range(self.cfg.iterations if bool(near.any()) else 0):
-            ego_c, _, ego_h = self.ego_circles(plan[:, :tc + 1], batch)
+        for i in range(self.cfg.iterations if bool(near.any()) else 0):
+            if i:  # the circles of the plan the previous pass re-timed
+                ego_c, _, ego_h = self.ego_circles(plan[:, :tc + 1], batch)
             arc, _ = path_arclength(plan[..., 0:2])  # [B, 1 + T]
             bound, conflict = path_bounds(ego_c, ego_r, ego_h, arc[:, :tc + 1], obs_c[:, :, near], obs_r[:, near],
                                           obs_valid[:, :, near], margin)
@@ -300,10 +301,6 @@ def _overlaps_now(ego_c: Tensor, ego_r: Tensor, obs_c: Tensor, obs_r: Tensor) ->
     d = (ego_c[:, None, :, None, :] - obs_c[:, :, None, :, :]).norm(dim=-1)  # [B, J, Ce, Co]
     reach = ego_r[:, None, None, None] + obs_r[:, :, None, None]
     return (d < reach).flatten(2).any(-1)
-
-
-def _unit(v: Tensor) -> Tensor:
-    return v / v.norm(dim=-1, keepdim=True).clamp_min(1e-9)
 
 
 __all__ = ["CollisionGuidance", "box_circles", "path_bounds", "delay_profile", "retime"]

@@ -86,7 +86,8 @@ def _norm2(v: Tensor) -> Tensor:
     return v.pow(2).sum(-1).clamp_min(1e-12).sqrt()
 
 
-def _unit(v: Tensor) -> Tensor:
+def unit_vector(v: Tensor) -> Tensor:
+    """``v`` scaled to unit length over the last dim (zero-safe: a zero vector stays zero)."""
     return v / _norm2(v).unsqueeze(-1)
 
 
@@ -111,7 +112,7 @@ def interpolate_path(xy: Tensor, cs: Tensor, s: Tensor) -> Tuple[Tensor, Tensor]
     """
     c, seg = path_arclength(xy)  # [B, K], [B, K-1]
     k = xy.shape[1]
-    heading = _unit(cs)  # [B, K, 2]
+    heading = unit_vector(cs)  # [B, K, 2]
     d = xy[:, 1:] - xy[:, :-1]  # [B, K-1, 2]
     long_enough = (seg > _EPS_LEN_M).unsqueeze(-1)
     u = torch.where(long_enough, d / seg.clamp_min(_EPS_LEN_M).unsqueeze(-1), heading[:, :-1])  # [B, K-1, 2]
@@ -127,7 +128,7 @@ def interpolate_path(xy: Tensor, cs: Tensor, s: Tensor) -> Tuple[Tensor, Tensor]
     f = ((s - c_i) / len_i.clamp_min(_EPS_LEN_M)).clamp(0.0, 1.0).unsqueeze(-1)
     h0 = torch.gather(heading, 1, gather2)
     h1 = torch.gather(heading, 1, gather2 + 1)
-    return points, _unit((1.0 - f) * h0 + f * h1)
+    return points, unit_vector((1.0 - f) * h0 + f * h1)
 
 
 def kinematic_path(xy: Tensor, min_turn_radius_m: float) -> Tensor:
@@ -152,7 +153,7 @@ def longitudinal_speed_history(agents_past: Tensor) -> Tensor:
     """[B, V] ego speed along its heading [m/s] at every history frame: v_k . (cos_k, sin_k)."""
     ego = agents_past[:, 0]  # [B, V, 11]
     v = ego[..., AgentChannel.VX:AgentChannel.VY + 1]
-    h = _unit(ego[..., AgentChannel.COS:AgentChannel.SIN + 1])
+    h = unit_vector(ego[..., AgentChannel.COS:AgentChannel.SIN + 1])
     return (v * h).sum(-1)
 
 
@@ -429,4 +430,4 @@ class PortHamiltonianGuidance(nn.Module):
 
 
 __all__ = ["PortHamiltonianGuidance", "kinematic_path", "PHNNOutput", "window_mean_accel", "future_accel_target",
-           "interpolate_path", "path_arclength", "longitudinal_speed_history"]
+           "interpolate_path", "path_arclength", "longitudinal_speed_history", "unit_vector"]
