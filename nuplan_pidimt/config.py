@@ -214,6 +214,35 @@ class CollisionGuidanceConfig:
 
 
 @dataclass(frozen=True)
+class SpeedSmoothingConfig:
+    """Jerk-penalised re-timing of the final ego plan from the current speed and acceleration
+    (:mod:`nuplan_pidimt.physics.speed_profile`).
+
+    A run-time sampler option like :class:`CollisionGuidanceConfig` (the checkpoint does not carry it). The path is
+    kept; the plan's arc length over time is replaced by the closest profile that starts at the ego's current speed
+    and acceleration, with a jerk penalty that is heavier during the first ``onset_s``. It runs after the PHNN
+    and before the collision constraint's final pass, which keeps the re-timed plan clear of obstacles.
+    """
+
+    enabled: bool = False
+    onset_s: float = 1.0  # [s] jerk intervals starting before this time get onset_jerk_weight
+    onset_jerk_weight: float = 10.0  # [s^6] weight of jerk^2 [(m/s^3)^2] against position error^2 [m^2], onset
+    jerk_weight: float = 0.1  # [s^6] the same weight after onset_s
+    bound_iterations: int = 4  # active-set passes that pin frames violating the collision bound to it
+    standstill_m: float = 0.5  # [m] plans moving less than this in total are left as they are (exact stops)
+    never_slower: bool = True  # never behind the plan's own arc length: eases braking onsets, never slows starts
+
+    def __post_init__(self) -> None:
+        _check(self.onset_s >= 0, f"SpeedSmoothingConfig.onset_s must be >= 0, got {self.onset_s}")
+        _check(self.onset_jerk_weight > 0,
+               f"SpeedSmoothingConfig.onset_jerk_weight must be > 0, got {self.onset_jerk_weight}")
+        _check(self.jerk_weight > 0, f"SpeedSmoothingConfig.jerk_weight must be > 0, got {self.jerk_weight}")
+        _check(self.bound_iterations >= 1,
+               f"SpeedSmoothingConfig.bound_iterations must be >= 1, got {self.bound_iterations}")
+        _check(self.standstill_m >= 0, f"SpeedSmoothingConfig.standstill_m must be >= 0, got {self.standstill_m}")
+
+
+@dataclass(frozen=True)
 class PHNNConfig:
     """Port-Hamiltonian guidance (paper Sec. IV-B, Eqs. 2-6)."""
 

@@ -11,7 +11,10 @@
 5. PHNN guidance of the ego plan (when the model has one and ``use_phnn`` is not False);
    with a ``collision`` constraint (:class:`~nuplan_pidimt.physics.collision.CollisionGuidance`), the ego row of
    every data prediction in step 3 (``in_solver``) and the final plan after step 5 (``after_phnn``) are delayed
-   along their own path until they clear the predicted neighbours and static objects;
+   along their own path until they clear the predicted neighbours and static objects; a ``smoother``
+   (:class:`~nuplan_pidimt.physics.speed_profile.SpeedSmoother`) re-times the ego plan along its path from the
+   current speed and acceleration (braking onsets eased, never slower than the plan), and that eased plan is
+   kept where the final collision pass finds nothing in its way (otherwise the un-eased plan's pass is used);
 6. headings from (cos, sin) by atan2; invalid agents' rows are zeroed (padding is zero *and* masked).
 
 Gradients: the whole call runs under ``torch.no_grad()``; the PHNN switches gradients on itself where it needs
@@ -29,6 +32,7 @@ from torch import Tensor, nn
 from nuplan_pidimt.diffusion.sde import VPSDE
 from nuplan_pidimt.diffusion.solver import DPMSolverPP
 from nuplan_pidimt.physics.collision import CollisionGuidance
+from nuplan_pidimt.physics.speed_profile import SpeedSmoother
 
 
 @dataclass
@@ -51,7 +55,8 @@ def _to_pose(state: Tensor) -> Tensor:
 def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[int] = None,
                  temperature: Optional[float] = None, generator: Optional[torch.Generator] = None,
                  use_phnn: Optional[bool] = None, order: Optional[int] = None,
-                 denoise_to_zero: bool = True, collision: Optional[CollisionGuidance] = None) -> PlanOutput:
+                 denoise_to_zero: bool = True, collision: Optional[CollisionGuidance] = None,
+                 smoother: Optional[SpeedSmoother] = None) -> PlanOutput:
     """Sample one plan per scene (see the module docstring).
 
     :param model: a PiDiMT (``cfg``, ``normalizer``, ``phnn``, ``encode``, ``denoise``); put it in eval mode.
@@ -63,6 +68,8 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
     :param order: DPM-Solver++ order (default ``cfg.sampler.order``).
     :param denoise_to_zero: return the data prediction at t_min (one extra network call).
     :param collision: collision constraint on the ego plan (None: off); its config says where it applies.
+    :param smoother: jerk-penalised re-timing of the ego plan from the current speed and acceleration after the
+        PHNN (None: off); with the final collision pass on, kept only for samples it leaves undelayed.
     """
     cfg = model.cfg
     steps = cfg.sampler.steps if steps is None else int(steps)
@@ -120,10 +127,19 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
             out = phnn(plans[:, 0], batch, ctx.pooled)
             plans = torch.cat([out.trajectory.unsqueeze(1), plans[:, 1:]], dim=1)
             a_est = out.a_est
+        smooth = smoother is not None and smoother.cfg.enabled
+        eased = smoother.apply(plans[:, 0], batch) if smooth else None
         delay = None
         if constrained and collision.cfg.after_phnn:
             ego, delay = collision.apply(plans[:, 0], batch, plans[:, 1:], ctx.agent_valid[:, 1:])
+            if smooth:  # the eased plan only where it runs into nothing: braking for an obstacle is not delayed
+                eased, eased_delay = collision.apply(eased, batch, plans[:, 1:], ctx.agent_valid[:, 1:])
+                clear = eased_delay.amax(-1) <= 0.0  # [B]
+                ego = torch.where(clear[:, None, None], eased, ego)
+                delay = torch.where(clear[:, None], eased_delay, delay)
             plans = torch.cat([ego.unsqueeze(1), plans[:, 1:]], dim=1)
+        elif smooth:
+            plans = torch.cat([eased.unsqueeze(1), plans[:, 1:]], dim=1)
         # 6. poses, invalid rows zeroed
         valid = ctx.agent_valid  # [B, N]
         vf = valid.to(plans.dtype)[..., None, None]

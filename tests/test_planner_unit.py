@@ -74,6 +74,13 @@ def test_config_is_validated_in_init_and_nothing_is_loaded():
         PiDiMTPlanner(collision_guidance={"margin_m": -1.0})
     assert PiDiMTPlannerConfig(collision_guidance={"enabled": False}).collision_config() is None
     assert PiDiMTPlannerConfig(collision_guidance={"margin_m": 1.0}).collision_config().margin_m == 1.0
+    with pytest.raises(ValueError, match="speed_smoothing.*onset"):
+        PiDiMTPlanner(speed_smoothing={"onset": 1.0})  # unknown smoothing key, named
+    with pytest.raises(ValueError, match="speed_smoothing.*jerk_weight"):
+        PiDiMTPlanner(speed_smoothing={"jerk_weight": -1.0})
+    assert PiDiMTPlannerConfig(speed_smoothing=None).smoothing_config() is None
+    assert PiDiMTPlannerConfig(speed_smoothing={"enabled": False}).smoothing_config() is None
+    assert PiDiMTPlannerConfig(speed_smoothing={"onset_s": 0.5}).smoothing_config().onset_s == 0.5
     p = PiDiMTPlanner(checkpoint_path="/does/not/exist.pt")
     assert p._model is None and p.requires_scenario is False
     assert p.observation_type() is DetectionsTracks

@@ -21,7 +21,7 @@ import logging
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Set, Type
+from typing import Any, Dict, List, Mapping, Optional, Set, Type
 
 import numpy as np
 import torch
@@ -35,7 +35,7 @@ from nuplan.planning.simulation.planner.planner_report import PlannerReport
 from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTrajectory
 from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory
 
-from nuplan_pidimt.config import CollisionGuidanceConfig, FeatureConfig
+from nuplan_pidimt.config import CollisionGuidanceConfig, FeatureConfig, SpeedSmoothingConfig
 from nuplan_pidimt.features.builder import build_features, collate, lanes_in_range, nearest_lane
 from nuplan_pidimt.features.raw import MapLane, RawScene
 from nuplan_pidimt.features.route import RouteCorrectionConfig
@@ -72,9 +72,13 @@ class PiDiMTPlannerConfig:
     # collision constraint on the sampled plan: CollisionGuidanceConfig fields over its defaults (on by default;
     # None or enabled: false -> off)
     collision_guidance: Optional[Dict[str, Any]] = field(default_factory=lambda: {"enabled": True})
+    # jerk-penalised re-timing of the final plan from the current speed and acceleration: SpeedSmoothingConfig
+    # fields over its defaults (None or enabled: false -> off)
+    speed_smoothing: Optional[Dict[str, Any]] = None
 
     def __post_init__(self) -> None:
         self.collision_config()  # a wrong key or value fails here, before any simulation starts
+        self.smoothing_config()
         if self.mode not in MODES:
             raise ValueError(f"PiDiMTPlanner.mode must be one of {MODES}, got {self.mode!r}")
         if not (self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:")):
@@ -96,15 +100,25 @@ class PiDiMTPlannerConfig:
 
     def collision_config(self) -> Optional[CollisionGuidanceConfig]:
         """The validated collision-constraint config, or None when off."""
-        if not self.collision_guidance:
-            return None
-        fields = dict(self.collision_guidance)
-        fields.setdefault("enabled", True)
-        try:
-            cfg = CollisionGuidanceConfig(**fields)
-        except TypeError as e:
-            raise ValueError(f"PiDiMTPlanner.collision_guidance: {e}") from None
-        return cfg if cfg.enabled else None
+        return _sampler_option("collision_guidance", self.collision_guidance, CollisionGuidanceConfig)
+
+    def smoothing_config(self) -> Optional[SpeedSmoothingConfig]:
+        """The validated speed-smoothing config, or None when off."""
+        return _sampler_option("speed_smoothing", self.speed_smoothing, SpeedSmoothingConfig)
+
+
+def _sampler_option(name: str, value: Optional[Mapping[str, Any]], cls: Type[Any]) -> Any:
+    """``cls(**value)`` with ``enabled`` defaulting to True; None when the option is off. A wrong key or value is a
+    ValueError naming the planner field."""
+    if not value:
+        return None
+    fields = dict(value)
+    fields.setdefault("enabled", True)
+    try:
+        cfg = cls(**fields)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"PiDiMTPlanner.{name}: {e}") from None
+    return cfg if cfg.enabled else None
 
 
 @dataclass(frozen=True)
@@ -191,6 +205,7 @@ class PiDiMTPlanner(AbstractPlanner):
         self._lane_cache: Dict[str, MapLane] = {}
         self._refiner: Any = None
         self._collision: Any = None
+        self._smoother: Any = None
         self._logged_reasons: Set[str] = set()
         self._fallback_reasons: Dict[str, int] = {}
         self._feature_building_runtimes: List[float] = []
@@ -226,6 +241,11 @@ class PiDiMTPlanner(AbstractPlanner):
                 from nuplan_pidimt.physics.collision import CollisionGuidance
 
                 self._collision = CollisionGuidance(collision_cfg, self._features_cfg)
+            smoothing_cfg = self._cfg.smoothing_config()
+            if smoothing_cfg is not None:
+                from nuplan_pidimt.physics.speed_profile import SpeedSmoother
+
+                self._smoother = SpeedSmoother(smoothing_cfg, self._features_cfg)
         if self._cfg.refine_enabled:
             from nuplan_pidimt.nuplan import refine_adapter
 
@@ -292,7 +312,8 @@ class PiDiMTPlanner(AbstractPlanner):
             t0 = time.perf_counter()
             gen = torch.Generator(device="cpu").manual_seed(self._cfg.seed + int(current_input.iteration.index))
             out = sample_plans(self._model, batch, steps=self._cfg.solver_steps, temperature=self._cfg.temperature,
-                               generator=gen, use_phnn=self._cfg.use_phnn, collision=self._collision)
+                               generator=gen, use_phnn=self._cfg.use_phnn, collision=self._collision,
+                               smoother=self._smoother)
             plan = out.ego[0].detach().cpu().numpy().astype(np.float64)
             self._inference_runtimes.append(time.perf_counter() - t0)
             if not np.all(np.isfinite(plan)):
