@@ -228,6 +228,7 @@ class SpeedSmoothingConfig:
     onset_s: float = 1.0  # [s] jerk intervals starting before this time get onset_jerk_weight
     onset_jerk_weight: float = 10.0  # [s^6] weight of jerk^2 [(m/s^3)^2] against position error^2 [m^2], onset
     jerk_weight: float = 0.1  # [s^6] the same weight after onset_s
+    onset_max_jerk_mps3: Optional[float] = None  # [m/s^3] hard bound on |jerk| before onset_s (None: none)
     bound_iterations: int = 4  # active-set passes that pin frames violating the collision bound to it
     standstill_m: float = 0.5  # [m] plans moving less than this in total are left as they are (exact stops)
     never_slower: bool = True  # never behind the plan's own arc length: eases braking onsets, never slows starts
@@ -237,6 +238,8 @@ class SpeedSmoothingConfig:
         _check(self.onset_jerk_weight > 0,
                f"SpeedSmoothingConfig.onset_jerk_weight must be > 0, got {self.onset_jerk_weight}")
         _check(self.jerk_weight > 0, f"SpeedSmoothingConfig.jerk_weight must be > 0, got {self.jerk_weight}")
+        _check(self.onset_max_jerk_mps3 is None or self.onset_max_jerk_mps3 > 0,
+               f"SpeedSmoothingConfig.onset_max_jerk_mps3 must be > 0 or None, got {self.onset_max_jerk_mps3}")
         _check(self.bound_iterations >= 1,
                f"SpeedSmoothingConfig.bound_iterations must be >= 1, got {self.bound_iterations}")
         _check(self.standstill_m >= 0, f"SpeedSmoothingConfig.standstill_m must be >= 0, got {self.standstill_m}")

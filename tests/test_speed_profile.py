@@ -206,3 +206,25 @@ def test_sample_plans_keeps_the_eased_plan_only_where_the_collision_pass_finds_i
                        sample_plans(model, batch, steps=2, collision=after).ego)
     batch["static_objects"][:, 0, StaticChannel.X] = 40.0  # out of reach: the eased plan is kept as it is
     assert torch.allclose(sample_plans(model, batch, steps=2, collision=after, smoother=smoother).ego, on.ego)
+
+
+def test_onset_jerk_bound_is_met_and_leaves_feasible_plans_alone() -> None:
+    onset_bound = torch.where(torch.arange(T, dtype=torch.float64) * DT < 1.0 - 1e-9, torch.tensor(2.0),
+                              torch.tensor(float("inf")))
+    light = torch.full((T,), 0.1, dtype=torch.float64)
+    ref = braking(10.0, 3.0)  # -3 m/s^2 from now with a0 = 0: a jerk of 30 m/s^3 in the first interval
+    s = smooth_arclength(ref, torch.tensor([10.0]), torch.tensor([0.0]), light, DT, iterations=8,
+                         max_jerk=onset_bound)
+    sp = torch.cat([torch.zeros(1, 1, dtype=s.dtype), s], dim=1)
+    v = (sp[:, 1:] - sp[:, :-1]) / DT  # mean speed of each interval
+    a = torch.cat([torch.zeros(1, 1, dtype=s.dtype), (v[:, 1:] - v[:, :-1]) / DT], dim=1)  # a0 = 0 first
+    assert float(((a[:, 1:10] - a[:, :9]) / DT).abs().max()) <= 2.0 + 1e-3  # the bound, in the first second
+    # hand check: a constant jerk of -2 m/s^3 from a0 = 0 gives v(1 s) = 10 - 2 / 2 = 9 m/s at most braking
+    assert float((sp[0, 11] - sp[0, 9]) / 0.2) >= 9.0 - 0.02
+    # a plan that already starts at the current acceleration with no jerk is returned as it is
+    gentle = braking(10.0, 1.0)
+    kept = smooth_arclength(gentle, torch.tensor([10.0]), torch.tensor([-1.0]), light, DT, iterations=8,
+                            max_jerk=onset_bound)
+    assert torch.allclose(kept, gentle, atol=1e-3)
+    with pytest.raises(ValueError, match="onset_max_jerk_mps3"):
+        SpeedSmoothingConfig(onset_max_jerk_mps3=0.0)

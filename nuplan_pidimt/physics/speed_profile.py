@@ -48,13 +48,14 @@ def jerk_response(num_frames: int, dt_s: float, dtype: torch.dtype = torch.float
 
 def smooth_arclength(ref_s: Tensor, v0: Tensor, a0: Tensor, jerk_weight: Tensor, dt_s: float,
                      upper_s: Optional[Tensor] = None, iterations: int = 4,
-                     lower_s: Optional[Tensor] = None) -> Tensor:
+                     lower_s: Optional[Tensor] = None, max_jerk: Optional[Tensor] = None) -> Tensor:
     """The jerk-penalised arc-length profile closest to ``ref_s`` (module docstring).
 
     :param ref_s: [B, T] reference arc length [m] at t = dt .. T dt. :param v0: [B] current speed [m/s].
     :param a0: [B] current acceleration [m/s^2]. :param jerk_weight: [T] ``lambda_i`` [s^6].
     :param upper_s: [B, T] largest allowed arc length (+inf: none) or None.
     :param lower_s: [B, T] smallest allowed arc length, non-decreasing and <= ``upper_s``, or None.
+    :param max_jerk: [T] bound on ``|u_i|`` [m/s^3] (+inf: none) or None; a violated bound pins ``u_i`` to it.
     :returns: [B, T] arc length, non-decreasing, >= 0, within the bounds.
     """
     b, t = ref_s.shape
@@ -66,23 +67,33 @@ def smooth_arclength(ref_s: Tensor, v0: Tensor, a0: Tensor, jerk_weight: Tensor,
     upper = None if upper_s is None else upper_s.to(dtype)
     lower = None if lower_s is None else lower_s.to(dtype)
     weight = torch.ones((b, t), dtype=dtype, device=ref_s.device)
-    reg = torch.diag_embed(jerk_weight.to(dtype).expand(b, t))  # [B, T, T]
+    lam = jerk_weight.to(dtype).expand(b, t)  # [B, T]
+    jerk_pin = torch.zeros_like(weight)  # weight pulling u_i to jerk_at (pinned jerks)
+    jerk_at = torch.zeros_like(weight)
     s = ref_s.to(dtype)
     for _ in range(iterations):
-        lhs = m.T @ (weight[:, :, None] * m) + reg  # [B, T, T]
-        rhs = (m.T @ (weight * (target - free))[:, :, None])  # [B, T, 1]
-        s = free + (m @ torch.linalg.solve(lhs, rhs))[..., 0]
+        lhs = m.T @ (weight[:, :, None] * m) + torch.diag_embed(lam + jerk_pin)  # [B, T, T]
+        rhs = (m.T @ (weight * (target - free))[:, :, None]) + (jerk_pin * jerk_at)[:, :, None]  # [B, T, 1]
+        u = torch.linalg.solve(lhs, rhs)[..., 0]
+        s = free + u @ m.T
         out = torch.zeros_like(s, dtype=torch.bool)
+        if max_jerk is not None:
+            bound = max_jerk.to(dtype).expand(b, t)
+            steep = (u.abs() > bound + 1e-6) & (jerk_pin == 0)
+            jerk_at = torch.where(steep, torch.sign(u) * bound, jerk_at)
+            jerk_pin = torch.where(steep, torch.full_like(jerk_pin, _PIN_WEIGHT * 1e2), jerk_pin)
+            out = steep
+        pin = torch.zeros_like(out)
         if upper is not None:
-            out = s > upper + 1e-6
-            target = torch.where(out, upper, target)
+            pin = s > upper + 1e-6
+            target = torch.where(pin, upper, target)
         if lower is not None:
             below = s < lower - 1e-6
             target = torch.where(below, lower, target)
-            out = out | below
-        if not bool(out.any()):
+            pin = pin | below
+        if not bool((out | pin).any()):
             break
-        weight = torch.where(out, torch.full_like(weight, _PIN_WEIGHT), weight)  # pinned frames stay pinned
+        weight = torch.where(pin, torch.full_like(weight, _PIN_WEIGHT), weight)  # pinned frames stay pinned
     s = torch.cummax(s.clamp_min(0.0), dim=1).values  # never backwards
     if lower is not None:
         s = torch.maximum(s, lower)
@@ -110,6 +121,14 @@ class SpeedSmoother:
         onset = torch.full_like(t_i, self.cfg.onset_jerk_weight)
         return torch.where(t_i < self.cfg.onset_s - 1e-9, onset, torch.full_like(t_i, self.cfg.jerk_weight))
 
+    def max_jerk(self, num_frames: int, dtype: torch.dtype, device: torch.device) -> Optional[Tensor]:
+        """[T] bound on ``|u_i|``: ``onset_max_jerk_mps3`` for ``t_i < onset_s``, +inf after (None: no bound)."""
+        if self.cfg.onset_max_jerk_mps3 is None:
+            return None
+        t_i = torch.arange(0, num_frames, dtype=dtype, device=device) * self.dt_s
+        return torch.where(t_i < self.cfg.onset_s - 1e-9, torch.full_like(t_i, self.cfg.onset_max_jerk_mps3),
+                           torch.full_like(t_i, float("inf")))
+
     def apply(self, ego_plan: Tensor, batch: Mapping[str, Tensor], upper_s: Optional[Tensor] = None) -> Tensor:
         """Re-time the ego plan along its own path.
 
@@ -127,7 +146,8 @@ class SpeedSmoother:
         end = ref[:, -1:].expand(-1, t)  # never beyond the end of the plan's own path (a stop stays a stop)
         upper = end if upper_s is None else torch.minimum(upper_s, end)
         new_s = smooth_arclength(ref, v0, a0, self.jerk_weights(t, ref.dtype, ref.device), self.dt_s, upper,
-                                 self.cfg.bound_iterations, lower_s=ref if self.cfg.never_slower else None)
+                                 self.cfg.bound_iterations, lower_s=ref if self.cfg.never_slower else None,
+                                 max_jerk=self.max_jerk(t, ref.dtype, ref.device))
         pts, hdg = interpolate_path(ego_plan[..., 0:2], ego_plan[..., 2:4], new_s)
         out = torch.cat([ego_plan[:, :1], torch.cat([pts, hdg], dim=-1)], dim=1)
         moving = ref[:, -1] >= self.cfg.standstill_m  # [B]
