@@ -232,6 +232,9 @@ class SpeedSmoothingConfig:
     bound_iterations: int = 4  # active-set passes that pin frames violating the collision bound to it
     standstill_m: float = 0.5  # [m] plans moving less than this in total are left as they are (exact stops)
     never_slower: bool = True  # never behind the plan's own arc length: eases braking onsets, never slows starts
+    # with the collision constraint on, the eased plan is kept only where the constraint's final pass, with this
+    # much more time headway [s] at the current speed, finds nothing in its way (else the un-eased plan is used)
+    accept_headway_s: float = 0.0
 
     def __post_init__(self) -> None:
         _check(self.onset_s >= 0, f"SpeedSmoothingConfig.onset_s must be >= 0, got {self.onset_s}")
@@ -243,6 +246,8 @@ class SpeedSmoothingConfig:
         _check(self.bound_iterations >= 1,
                f"SpeedSmoothingConfig.bound_iterations must be >= 1, got {self.bound_iterations}")
         _check(self.standstill_m >= 0, f"SpeedSmoothingConfig.standstill_m must be >= 0, got {self.standstill_m}")
+        _check(self.accept_headway_s >= 0,
+               f"SpeedSmoothingConfig.accept_headway_s must be >= 0, got {self.accept_headway_s}")
 
 
 @dataclass(frozen=True)

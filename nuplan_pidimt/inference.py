@@ -133,10 +133,11 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
         if constrained and collision.cfg.after_phnn:
             ego, delay = collision.apply(plans[:, 0], batch, plans[:, 1:], ctx.agent_valid[:, 1:])
             if smooth:  # the eased plan only where it runs into nothing: braking for an obstacle is not delayed
-                eased, eased_delay = collision.apply(eased, batch, plans[:, 1:], ctx.agent_valid[:, 1:])
-                clear = eased_delay.amax(-1) <= 0.0  # [B]
+                check = collision.with_headway(collision.cfg.headway_s + smoother.cfg.accept_headway_s)
+                _, eased_delay = check.apply(eased, batch, plans[:, 1:], ctx.agent_valid[:, 1:])
+                clear = eased_delay.amax(-1) <= 0.0  # [B]; clear with more headway => clear with the constraint's
                 ego = torch.where(clear[:, None, None], eased, ego)
-                delay = torch.where(clear[:, None], eased_delay, delay)
+                delay = torch.where(clear[:, None], torch.zeros_like(delay), delay)
             plans = torch.cat([ego.unsqueeze(1), plans[:, 1:]], dim=1)
         elif smooth:
             plans = torch.cat([eased.unsqueeze(1), plans[:, 1:]], dim=1)

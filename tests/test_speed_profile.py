@@ -166,6 +166,8 @@ def test_sample_plans_keeps_the_eased_plan_only_where_the_collision_pass_finds_i
     batch["agents_past"][:, 0, -1, AgentChannel.COS:AgentChannel.SIN + 1] = torch.tensor([1.0, 0.0])
     batch["agents_past"][:, 0, -1, AgentChannel.WIDTH] = 2.297
     batch["agents_past"][:, 0, -1, AgentChannel.LENGTH] = 5.176
+    batch["agents_past"][:, 0, -1, AgentChannel.VX] = 10.0
+    batch["agents_past"][:, 0, -1, AgentChannel.VY] = 0.0
     batch["agents_past"][:, 1:] = 0.0
     batch["agents_past_mask"][:, 1:] = False
     batch["static_objects_mask"][:] = False
@@ -206,6 +208,10 @@ def test_sample_plans_keeps_the_eased_plan_only_where_the_collision_pass_finds_i
                        sample_plans(model, batch, steps=2, collision=after).ego)
     batch["static_objects"][:, 0, StaticChannel.X] = 40.0  # out of reach: the eased plan is kept as it is
     assert torch.allclose(sample_plans(model, batch, steps=2, collision=after, smoother=smoother).ego, on.ego)
+    # ... unless it must also keep 3 s of headway at 10 m/s (30 m more clearance): then the un-eased plan
+    strict = SpeedSmoother(SpeedSmoothingConfig(enabled=True, accept_headway_s=3.0), TINY)
+    assert torch.equal(sample_plans(model, batch, steps=2, collision=after, smoother=strict).ego,
+                       sample_plans(model, batch, steps=2, collision=after).ego)
 
 
 def test_onset_jerk_bound_is_met_and_leaves_feasible_plans_alone() -> None:

@@ -43,6 +43,7 @@ Glossary: B batch, T future frames, J obstacles, C circles per box.
 """
 from __future__ import annotations
 
+import dataclasses
 from typing import Mapping, Optional, Tuple
 
 import torch
@@ -130,6 +131,12 @@ class CollisionGuidance:
         self.features = features
         dt = features.future_dt_s
         self.num_frames = max(1, min(features.future_steps, int(round(cfg.horizon_s / dt))))
+
+    def with_headway(self, headway_s: float) -> "CollisionGuidance":
+        """The same constraint with another ``headway_s`` (itself when unchanged)."""
+        if headway_s == self.cfg.headway_s:
+            return self
+        return CollisionGuidance(dataclasses.replace(self.cfg, headway_s=headway_s), self.features)
 
     def obstacles(self, batch: Mapping[str, Tensor], neighbours: Optional[Tensor], neighbours_valid: Optional[Tensor]
                   ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
