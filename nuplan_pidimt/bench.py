@@ -59,13 +59,15 @@ def _set_threads(threads: Optional[int]) -> int:
 
 def bench_model(preset: str, steps: int, threads: Optional[int] = None, repeats: int = 20, warmup: int = 3,
                 seed: int = 0, order: Optional[int] = None, use_phnn: Optional[bool] = None,
-                collision: bool = False) -> Dict[str, object]:
+                collision: bool = False, smoothing: bool = False) -> Dict[str, object]:
     """One planning call's latency; see the module docstring. ``collision``: with the collision constraint
-    (``CollisionGuidanceConfig`` defaults, as ``planner=pidimt`` runs it) on the random scene."""
-    from nuplan_pidimt.config import CollisionGuidanceConfig
+    (``CollisionGuidanceConfig`` defaults, as ``planner=pidimt`` runs it) on the random scene; ``smoothing``: with
+    the speed smoothing (``SpeedSmoothingConfig`` defaults)."""
+    from nuplan_pidimt.config import CollisionGuidanceConfig, SpeedSmoothingConfig
     from nuplan_pidimt.inference import sample_plans
     from nuplan_pidimt.model.pidimt import PiDiMT
     from nuplan_pidimt.physics.collision import CollisionGuidance
+    from nuplan_pidimt.physics.speed_profile import SpeedSmoother
     from nuplan_pidimt.schema import random_batch
 
     if steps < 1 or repeats < 1 or warmup < 0:
@@ -78,16 +80,18 @@ def bench_model(preset: str, steps: int, threads: Optional[int] = None, repeats:
                          with_targets=False)
     gen = torch.Generator().manual_seed(seed + 1)
     guard = CollisionGuidance(CollisionGuidanceConfig(enabled=True), cfg.features) if collision else None
+    smoother = SpeedSmoother(SpeedSmoothingConfig(enabled=True), cfg.features) if smoothing else None
 
     def call() -> object:
         return sample_plans(model, batch, steps=steps, generator=gen, order=order, use_phnn=use_phnn,
-                            collision=guard)
+                            collision=guard, smoother=smoother)
 
     with torch.no_grad():
         timing = _timeit(call, repeats, warmup)
     return {"preset": preset, "params": sum(p.numel() for p in model.parameters()), "steps": steps,
             "threads": n_threads, **timing, "repeats": repeats,
             "phnn": model.phnn is not None and use_phnn is not False, "collision": collision,
+            "smoothing": smoothing,
             "order": cfg.sampler.order if order is None else order, "torch": torch.__version__}
 
 
@@ -157,6 +161,8 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--no-phnn", action="store_true", help="skip PHNN guidance (to measure its cost)")
     m.add_argument("--collision", action="store_true",
                    help="with the collision constraint (CollisionGuidanceConfig defaults, as planner=pidimt)")
+    m.add_argument("--smoothing", action="store_true",
+                   help="with the speed smoothing (SpeedSmoothingConfig defaults, as planner=pidimt)")
     s = sub.add_parser("scan", help="speed of the Mamba selective-scan back-ends")
     s.add_argument("--preset", default="base", choices=sorted(PRESETS))
     s.add_argument("--batch", type=int, default=1)
@@ -172,7 +178,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         if args.what == "model":
             print(json.dumps(bench_model(args.preset, args.steps, args.threads, args.repeats, args.warmup,
                                          args.seed, args.order, False if args.no_phnn else None,
-                                         args.collision)), flush=True)
+                                         args.collision, args.smoothing)), flush=True)
         else:
             for line in bench_scan(args.preset, args.batch, args.threads, args.repeats, args.warmup):
                 print(json.dumps(line), flush=True)

@@ -218,23 +218,26 @@ class SpeedSmoothingConfig:
     """Jerk-penalised re-timing of the final ego plan from the current speed and acceleration
     (:mod:`nuplan_pidimt.physics.speed_profile`).
 
-    A run-time sampler option like :class:`CollisionGuidanceConfig` (the checkpoint does not carry it). The path is
+    A run-time sampler option like :class:`CollisionGuidanceConfig` (the checkpoint does not carry it); the
+    defaults are the values measured best on the synthetic val split (README "Results"). The path is
     kept; the plan's arc length over time is replaced by the closest profile that starts at the ego's current speed
-    and acceleration, with a jerk penalty that is heavier during the first ``onset_s``. It runs after the PHNN
-    and before the collision constraint's final pass, which keeps the re-timed plan clear of obstacles.
+    and acceleration, with a jerk penalty that is heavier during the first ``onset_s``: braking onsets are eased
+    (the plan is never slower than the network's). It runs after the PHNN; with the collision constraint on, the
+    eased plan is used only where the constraint's final pass, with ``accept_headway_s`` more headway, finds
+    nothing in its way, and the un-eased plan's constrained version otherwise.
     """
 
     enabled: bool = False
     onset_s: float = 1.0  # [s] jerk intervals starting before this time get onset_jerk_weight
-    onset_jerk_weight: float = 10.0  # [s^6] weight of jerk^2 [(m/s^3)^2] against position error^2 [m^2], onset
-    jerk_weight: float = 0.1  # [s^6] the same weight after onset_s
+    onset_jerk_weight: float = 30.0  # [s^6] weight of jerk^2 [(m/s^3)^2] against position error^2 [m^2], onset
+    jerk_weight: float = 10.0  # [s^6] the same weight after onset_s
     onset_max_jerk_mps3: Optional[float] = None  # [m/s^3] hard bound on |jerk| before onset_s (None: none)
-    bound_iterations: int = 4  # active-set passes that pin frames violating the collision bound to it
+    bound_iterations: int = 4  # active-set passes pinning frames outside the arc-length bounds (and steep jerks)
     standstill_m: float = 0.5  # [m] plans moving less than this in total are left as they are (exact stops)
     never_slower: bool = True  # never behind the plan's own arc length: eases braking onsets, never slows starts
     # with the collision constraint on, the eased plan is kept only where the constraint's final pass, with this
     # much more time headway [s] at the current speed, finds nothing in its way (else the un-eased plan is used)
-    accept_headway_s: float = 0.0
+    accept_headway_s: float = 1.0
 
     def __post_init__(self) -> None:
         _check(self.onset_s >= 0, f"SpeedSmoothingConfig.onset_s must be >= 0, got {self.onset_s}")

@@ -22,6 +22,10 @@ def test_bench_model_prints_one_json_line(capsys: pytest.CaptureFixture) -> None
     assert bench.main(["model", "--preset", "small", "--steps", "2", "--repeats", "2", "--warmup", "1",
                        "--collision"]) == 0
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["collision"] is True
+    assert bench.main(["model", "--preset", "small", "--steps", "2", "--repeats", "2", "--warmup", "1",
+                       "--collision", "--smoothing"]) == 0
+    rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rec["collision"] is True and rec["smoothing"] is True
 
 
 def test_bench_scan_lines_through_the_cli(capsys: pytest.CaptureFixture) -> None:

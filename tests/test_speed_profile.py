@@ -171,7 +171,7 @@ def test_sample_plans_keeps_the_eased_plan_only_where_the_collision_pass_finds_i
     batch["agents_past"][:, 1:] = 0.0
     batch["agents_past_mask"][:, 1:] = False
     batch["static_objects_mask"][:] = False
-    smoother = SpeedSmoother(SpeedSmoothingConfig(enabled=True), TINY)
+    smoother = SpeedSmoother(SpeedSmoothingConfig(enabled=True, accept_headway_s=0.0), TINY)
     off = sample_plans(model, batch, steps=2)
     on = sample_plans(model, batch, steps=2, smoother=smoother)
     # the same as smoothing the unsmoothed output by hand (frame 0 = the current state)
@@ -209,7 +209,7 @@ def test_sample_plans_keeps_the_eased_plan_only_where_the_collision_pass_finds_i
     batch["static_objects"][:, 0, StaticChannel.X] = 40.0  # out of reach: the eased plan is kept as it is
     assert torch.allclose(sample_plans(model, batch, steps=2, collision=after, smoother=smoother).ego, on.ego)
     # ... unless it must also keep 3 s of headway at 10 m/s (30 m more clearance): then the un-eased plan
-    strict = SpeedSmoother(SpeedSmoothingConfig(enabled=True, accept_headway_s=3.0), TINY)
+    strict = SpeedSmoother(SpeedSmoothingConfig(enabled=True, accept_headway_s=3.0), TINY)  # the default is 1 s
     assert torch.equal(sample_plans(model, batch, steps=2, collision=after, smoother=strict).ego,
                        sample_plans(model, batch, steps=2, collision=after).ego)
 

@@ -13,12 +13,17 @@ replaces the profile by the closest one that
   ``never_slower``, at least the plan's own arc length (braking onsets are eased by braking later, starts are
   never slowed: easing a start from standstill keeps the planned speed one second ahead under the devkit
   tracker's stopping threshold, measured). Frames outside a bound are pinned to it with a large weight, for
-  ``bound_iterations`` active-set passes, and a final clamp enforces the bounds exactly.
+  ``bound_iterations`` active-set passes, and a final clamp enforces the bounds exactly. With
+  ``onset_max_jerk_mps3`` the onset jerks are also bounded the same way (a jerk beyond it is pinned to it).
+
+The smoother knows nothing about obstacles: braking later is only safe where nothing is in the way, so
+:func:`~nuplan_pidimt.inference.sample_plans` keeps the eased plan only where the collision constraint, with
+``accept_headway_s`` more headway, finds it clear, and uses the un-eased plan's constrained version otherwise.
 
 With exact integration of constant jerk, ``s = s_free + M u`` where ``s_free_k = v0 t_k + a0 t_k^2 / 2`` and
 ``M[k, i] = (tau^3 - max(tau - dt, 0)^3) / 6``, ``tau = t_k - t_i`` (> 0). Minimising
 ``sum_k w_k (s_k - r_k)^2 + sum_i lambda_i u_i^2`` is the linear solve
-``(M^T W M + diag(lambda)) u = M^T W (r - s_free)``: one batched [T, T] solve per pass, no iterations to tune.
+``(M^T W M + diag(lambda)) u = M^T W (r - s_free)``: one batched [T, T] solve per pass (float64).
 The result is made monotone (never backwards) and non-negative; the pose of each frame is read off the plan's
 own path at its new arc length, so the path is unchanged. Plans moving less than ``standstill_m`` in total are
 left alone (exact stops stay exact). Everything is in the current ego frame, physical units; no devkit types.
