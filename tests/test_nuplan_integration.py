@@ -201,6 +201,22 @@ def test_collision_constraint_overrides_as_the_readme_gives_them(overrides, expe
     assert refine._cfg.collision_config() is None  # the refinement was measured without it
 
 
+@pytest.mark.parametrize("overrides, expected", [
+    ([], {"enabled": True, "onset_jerk_weight": 30.0, "jerk_weight": 10.0, "accept_headway_s": 1.0}),
+    (["planner.pidimt.speed_smoothing=null"], None),
+    (["+planner.pidimt.speed_smoothing.accept_headway_s=0"], {"accept_headway_s": 0.0, "jerk_weight": 10.0})])
+def test_speed_smoothing_overrides_as_the_readme_gives_them(overrides, expected):
+    cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt"] + overrides)
+    got = instantiate(cfg.planner.pidimt)._cfg.smoothing_config()
+    if expected is None:
+        assert got is None
+    else:
+        assert all(getattr(got, k) == v for k, v in expected.items()), got
+    refine = instantiate(_compose(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt_refine"])
+                         .planner.pidimt_refine)
+    assert refine._cfg.smoothing_config() is None  # the refinement was measured without it
+
+
 @pytest.mark.parametrize("mode, planner_name", [
     ("closed_loop_nonreactive_agents", "pidimt"), ("closed_loop_reactive_agents", "pidimt"),
     ("closed_loop_nonreactive_agents", "pidimt_refine"), ("closed_loop_reactive_agents", "pdm_style_refine_only")])

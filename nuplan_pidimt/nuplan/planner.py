@@ -73,8 +73,8 @@ class PiDiMTPlannerConfig:
     # None or enabled: false -> off)
     collision_guidance: Optional[Dict[str, Any]] = field(default_factory=lambda: {"enabled": True})
     # jerk-penalised re-timing of the final plan from the current speed and acceleration: SpeedSmoothingConfig
-    # fields over its defaults (None or enabled: false -> off)
-    speed_smoothing: Optional[Dict[str, Any]] = None
+    # fields over its defaults (on by default; None or enabled: false -> off)
+    speed_smoothing: Optional[Dict[str, Any]] = field(default_factory=lambda: {"enabled": True})
 
     def __post_init__(self) -> None:
         self.collision_config()  # a wrong key or value fails here, before any simulation starts

@@ -21,3 +21,7 @@ pidimt:
     enabled: true             # along the plan's own path until it clears what it runs into. Fields of
                               # CollisionGuidanceConfig override its defaults (margin_m: 1.0, max_accel_mps2: 2.0,
                               # ...); null or enabled: false -> the network's plan as sampled (README "Results")
+  speed_smoothing:            # jerk-penalised re-timing of the plan from the current speed and acceleration
+    enabled: true             # (nuplan_pidimt.physics.speed_profile): eases braking onsets, kept only where the
+                              # collision constraint finds the eased plan clear with 1 s more headway. Fields of
+                              # SpeedSmoothingConfig override its defaults; null -> off (README "Results")
