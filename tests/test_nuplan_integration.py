@@ -183,38 +183,29 @@ def test_planner_pidimt_resolves_through_the_plugin():
     assert isinstance(planner, PiDiMTPlanner) and planner._cfg.solver_steps == 3 and planner._model is None
 
 
-@pytest.mark.parametrize("overrides, expected", [
-    ([], {"enabled": True, "margin_m": 1.0, "max_accel_mps2": 2.0, "in_solver": True}),
-    (["planner.pidimt.collision_guidance=null"], None),
-    (["+planner.pidimt.collision_guidance.in_solver=false"], {"in_solver": False, "margin_m": 1.0}),
-    (["+planner.pidimt.collision_guidance.max_accel_mps2=null", "+planner.pidimt.collision_guidance.margin_m=0.5"],
-     {"max_accel_mps2": None, "margin_m": 0.5})])
-def test_collision_constraint_overrides_as_the_readme_gives_them(overrides, expected):
+@pytest.mark.parametrize("config_of, overrides, expected", [
+    ("collision_config", [], {"enabled": True, "margin_m": 1.0, "max_accel_mps2": 2.0, "in_solver": True}),
+    ("collision_config", ["planner.pidimt.collision_guidance=null"], None),
+    ("collision_config", ["+planner.pidimt.collision_guidance.in_solver=false"],
+     {"in_solver": False, "margin_m": 1.0}),
+    ("collision_config", ["+planner.pidimt.collision_guidance.max_accel_mps2=null",
+                          "+planner.pidimt.collision_guidance.margin_m=0.5"],
+     {"max_accel_mps2": None, "margin_m": 0.5}),
+    ("smoothing_config", [], {"enabled": True, "onset_jerk_weight": 30.0, "jerk_weight": 10.0,
+                              "accept_headway_s": 1.0}),
+    ("smoothing_config", ["planner.pidimt.speed_smoothing=null"], None),
+    ("smoothing_config", ["+planner.pidimt.speed_smoothing.accept_headway_s=0"],
+     {"accept_headway_s": 0.0, "jerk_weight": 10.0})])
+def test_sampler_options_resolve_from_the_overrides_the_readme_gives(config_of, overrides, expected):
     cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt"] + overrides)
-    got = instantiate(cfg.planner.pidimt)._cfg.collision_config()
+    got = getattr(instantiate(cfg.planner.pidimt)._cfg, config_of)()
     if expected is None:
         assert got is None
     else:
         assert all(getattr(got, k) == v for k, v in expected.items()), got
     refine = instantiate(_compose(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt_refine"])
                          .planner.pidimt_refine)
-    assert refine._cfg.collision_config() is None  # the refinement was measured without it
-
-
-@pytest.mark.parametrize("overrides, expected", [
-    ([], {"enabled": True, "onset_jerk_weight": 30.0, "jerk_weight": 10.0, "accept_headway_s": 1.0}),
-    (["planner.pidimt.speed_smoothing=null"], None),
-    (["+planner.pidimt.speed_smoothing.accept_headway_s=0"], {"accept_headway_s": 0.0, "jerk_weight": 10.0})])
-def test_speed_smoothing_overrides_as_the_readme_gives_them(overrides, expected):
-    cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt"] + overrides)
-    got = instantiate(cfg.planner.pidimt)._cfg.smoothing_config()
-    if expected is None:
-        assert got is None
-    else:
-        assert all(getattr(got, k) == v for k, v in expected.items()), got
-    refine = instantiate(_compose(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt_refine"])
-                         .planner.pidimt_refine)
-    assert refine._cfg.smoothing_config() is None  # the refinement was measured without it
+    assert getattr(refine._cfg, config_of)() is None  # the refinement was measured without either
 
 
 @pytest.mark.parametrize("mode, planner_name", [
