@@ -69,7 +69,8 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
     :param denoise_to_zero: return the data prediction at t_min (one extra network call).
     :param collision: collision constraint on the ego plan (None: off); its config says where it applies.
     :param smoother: jerk-penalised re-timing of the ego plan from the current speed and acceleration after the
-        PHNN (None: off); with the final collision pass on, kept only for samples it leaves undelayed.
+        PHNN (None: off); with a ``collision`` constraint, kept only for samples it finds clear (with the
+        smoother's ``accept_headway_s`` added to its headway), the others keep the un-eased plan.
     """
     cfg = model.cfg
     steps = cfg.sampler.steps if steps is None else int(steps)
@@ -127,20 +128,19 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
             out = phnn(plans[:, 0], batch, ctx.pooled)
             plans = torch.cat([out.trajectory.unsqueeze(1), plans[:, 1:]], dim=1)
             a_est = out.a_est
-        smooth = smoother is not None and smoother.cfg.enabled
-        eased = smoother.apply(plans[:, 0], batch) if smooth else None
-        delay = None
+        ego, delay = plans[:, 0], None
         if constrained and collision.cfg.after_phnn:
-            ego, delay = collision.apply(plans[:, 0], batch, plans[:, 1:], ctx.agent_valid[:, 1:])
-            if smooth:  # the eased plan only where it runs into nothing: braking for an obstacle is not delayed
+            ego, delay = collision.apply(ego, batch, plans[:, 1:], ctx.agent_valid[:, 1:])
+        if smoother is not None and smoother.cfg.enabled:
+            eased = smoother.apply(plans[:, 0], batch)
+            if constrained:  # the eased plan only where it runs into nothing: braking for an obstacle stays
                 check = collision.with_headway(collision.cfg.headway_s + smoother.cfg.accept_headway_s)
                 _, eased_delay = check.apply(eased, batch, plans[:, 1:], ctx.agent_valid[:, 1:])
                 clear = eased_delay.amax(-1) <= 0.0  # [B]; clear with more headway => clear with the constraint's
-                ego = torch.where(clear[:, None, None], eased, ego)
-                delay = torch.where(clear[:, None], torch.zeros_like(delay), delay)
-            plans = torch.cat([ego.unsqueeze(1), plans[:, 1:]], dim=1)
-        elif smooth:
-            plans = torch.cat([eased.unsqueeze(1), plans[:, 1:]], dim=1)
+                eased = torch.where(clear[:, None, None], eased, ego)
+                delay = None if delay is None else torch.where(clear[:, None], torch.zeros_like(delay), delay)
+            ego = eased
+        plans = torch.cat([ego.unsqueeze(1), plans[:, 1:]], dim=1)
         # 6. poses, invalid rows zeroed
         valid = ctx.agent_valid  # [B, N]
         vf = valid.to(plans.dtype)[..., None, None]

@@ -206,7 +206,12 @@ def test_sample_plans_keeps_the_eased_plan_only_where_the_collision_pass_finds_i
                                                       in_solver=False), TINY)
     assert torch.equal(sample_plans(model, batch, steps=2, collision=after, smoother=smoother).ego,
                        sample_plans(model, batch, steps=2, collision=after).ego)
+    # with no final pass (after_phnn=false) the eased plan is still checked: in the way -> the plan as sampled
+    nowhere = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0, max_accel_mps2=None,
+                                                        in_solver=False, after_phnn=False), TINY)
+    assert torch.equal(sample_plans(model, batch, steps=2, collision=nowhere, smoother=smoother).ego, off.ego)
     batch["static_objects"][:, 0, StaticChannel.X] = 40.0  # out of reach: the eased plan is kept as it is
+    assert torch.allclose(sample_plans(model, batch, steps=2, collision=nowhere, smoother=smoother).ego, on.ego)
     assert torch.allclose(sample_plans(model, batch, steps=2, collision=after, smoother=smoother).ego, on.ego)
     # ... unless it must also keep 3 s of headway at 10 m/s (30 m more clearance): then the un-eased plan
     strict = SpeedSmoother(SpeedSmoothingConfig(enabled=True, accept_headway_s=3.0), TINY)  # the default is 1 s

@@ -39,7 +39,8 @@ from nuplan_pidimt.config import FeatureConfig, SpeedSmoothingConfig
 from nuplan_pidimt.physics.phnn import interpolate_path, path_arclength
 from nuplan_pidimt.schema import EgoChannel
 
-_PIN_WEIGHT = 1.0e4  # weight of a frame pinned to the upper bound (tracking weight of the others: 1)
+_PIN_WEIGHT = 1.0e4  # weight of a frame pinned to a bound on its arc length (tracking weight of the others: 1)
+_PIN_JERK_WEIGHT = 1.0e6  # weight pulling a pinned jerk interval to its bound
 
 
 def jerk_response(num_frames: int, dt_s: float, dtype: torch.dtype = torch.float64,
@@ -86,7 +87,7 @@ def smooth_arclength(ref_s: Tensor, v0: Tensor, a0: Tensor, jerk_weight: Tensor,
             bound = max_jerk.to(dtype).expand(b, t)
             steep = (u.abs() > bound + 1e-6) & (jerk_pin == 0)
             jerk_at = torch.where(steep, torch.sign(u) * bound, jerk_at)
-            jerk_pin = torch.where(steep, torch.full_like(jerk_pin, _PIN_WEIGHT * 1e2), jerk_pin)
+            jerk_pin = torch.where(steep, torch.full_like(jerk_pin, _PIN_JERK_WEIGHT), jerk_pin)
             out = steep
         pin = torch.zeros_like(out)
         if upper is not None:
@@ -134,12 +135,11 @@ class SpeedSmoother:
         return torch.where(t_i < self.cfg.onset_s - 1e-9, torch.full_like(t_i, self.cfg.onset_max_jerk_mps3),
                            torch.full_like(t_i, float("inf")))
 
-    def apply(self, ego_plan: Tensor, batch: Mapping[str, Tensor], upper_s: Optional[Tensor] = None) -> Tensor:
+    def apply(self, ego_plan: Tensor, batch: Mapping[str, Tensor]) -> Tensor:
         """Re-time the ego plan along its own path.
 
         :param ego_plan: [B, 1 + T, 4] physical ego plan (x, y, cos, sin; rear axle), frame 0 = current.
         :param batch: the physical scene batch (``ego_current`` gives v0 and a0).
-        :param upper_s: [B, T] largest allowed arc length per future frame (+inf: none) or None.
         :returns: [B, 1 + T, 4] re-timed plan (frame 0 unchanged).
         """
         ego = batch["ego_current"]
@@ -149,8 +149,7 @@ class SpeedSmoother:
         ref = arc[:, 1:]
         t = ref.shape[1]
         end = ref[:, -1:].expand(-1, t)  # never beyond the end of the plan's own path (a stop stays a stop)
-        upper = end if upper_s is None else torch.minimum(upper_s, end)
-        new_s = smooth_arclength(ref, v0, a0, self.jerk_weights(t, ref.dtype, ref.device), self.dt_s, upper,
+        new_s = smooth_arclength(ref, v0, a0, self.jerk_weights(t, ref.dtype, ref.device), self.dt_s, end,
                                  self.cfg.bound_iterations, lower_s=ref if self.cfg.never_slower else None,
                                  max_jerk=self.max_jerk(t, ref.dtype, ref.device))
         pts, hdg = interpolate_path(ego_plan[..., 0:2], ego_plan[..., 2:4], new_s)
