@@ -134,7 +134,7 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
         if smoother is not None and smoother.cfg.enabled:
             eased = smoother.apply(plans[:, 0], batch)
             if constrained:  # the eased plan only where it runs into nothing: braking for an obstacle stays
-                check = collision.with_headway(collision.cfg.headway_s + smoother.cfg.accept_headway_s)
+                check = collision.variant(headway_s=collision.cfg.headway_s + smoother.cfg.accept_headway_s)
                 _, eased_delay = check.apply(eased, batch, plans[:, 1:], ctx.agent_valid[:, 1:])
                 clear = eased_delay.amax(-1) <= 0.0  # [B]; clear with more headway => clear with the constraint's
                 eased = torch.where(clear[:, None, None], eased, ego)

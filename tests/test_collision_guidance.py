@@ -304,3 +304,12 @@ def test_skip_behind_rear_yields_to_a_vehicle_alongside_that_cuts_in() -> None:
     assert float(rear[0, -1, 0]) < 24.0 - 2.5 - 4.049  # yielded: stops behind where it stops
     with pytest.raises(ValueError, match="skip_behind"):
         CollisionGuidanceConfig(skip_behind="front")
+
+
+def test_variant_changes_only_the_named_fields() -> None:
+    g = guidance(margin_m=1.0)
+    assert g.variant(margin_m=1.0) is g and g.variant() is g
+    v = g.variant(headway_s=1.5, skip_behind="rear")
+    assert (v.cfg.headway_s, v.cfg.skip_behind, v.cfg.margin_m) == (1.5, "rear", 1.0) and g.cfg.headway_s == 0.0
+    with pytest.raises(ValueError, match="skip_behind"):
+        g.variant(skip_behind="side")

@@ -132,11 +132,11 @@ class CollisionGuidance:
         dt = features.future_dt_s
         self.num_frames = max(1, min(features.future_steps, int(round(cfg.horizon_s / dt))))
 
-    def with_headway(self, headway_s: float) -> "CollisionGuidance":
-        """The same constraint with another ``headway_s`` (itself when unchanged)."""
-        if headway_s == self.cfg.headway_s:
+    def variant(self, **changes: object) -> "CollisionGuidance":
+        """The same constraint with some :class:`CollisionGuidanceConfig` fields changed (itself when none is)."""
+        if all(getattr(self.cfg, k) == v for k, v in changes.items()):
             return self
-        return CollisionGuidance(dataclasses.replace(self.cfg, headway_s=headway_s), self.features)
+        return CollisionGuidance(dataclasses.replace(self.cfg, **changes), self.features)
 
     def obstacles(self, batch: Mapping[str, Tensor], neighbours: Optional[Tensor], neighbours_valid: Optional[Tensor]
                   ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:

@@ -12,8 +12,9 @@ replaces the profile by the closest one that
 * stays between bounds on the arc length: at most the end of the plan's own path (a stop stays a stop) and, with
   ``never_slower``, at least the plan's own arc length (braking onsets are eased by braking later, starts are
   never slowed: traced on a val scenario, an eased start from standstill kept the plan at 0.0 m for 2 s, under
-  the devkit LQR tracker's 0.2 m/s stopping threshold, and the ego never started). Frames outside a bound are pinned to it with a large weight, for
-  ``bound_iterations`` active-set passes, and a final clamp enforces the bounds exactly. With
+  the devkit LQR tracker's 0.2 m/s stopping threshold, and the ego never started). Frames outside a bound are
+  pinned to it with a large weight, for ``bound_iterations`` active-set passes, and a final clamp enforces the
+  bounds exactly. With
   ``onset_max_jerk_mps3`` the onset jerks are also bounded the same way (a jerk beyond it is pinned to it).
 
 The smoother knows nothing about obstacles: braking later is only safe where nothing is in the way, so
