@@ -129,17 +129,22 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
             plans = torch.cat([out.trajectory.unsqueeze(1), plans[:, 1:]], dim=1)
             a_est = out.a_est
         ego, delay = plans[:, 0], None
-        if constrained and collision.cfg.after_phnn:
-            ego, delay = collision.apply(ego, batch, plans[:, 1:], ctx.agent_valid[:, 1:])
+        eased = clear = None  # the smoothed ego plan, and [B] the samples that keep it
         if smoother is not None and smoother.cfg.enabled:
-            eased = smoother.apply(plans[:, 0], batch)
+            eased = smoother.apply(ego, batch)
+            clear = torch.ones(ego.shape[0], dtype=torch.bool, device=ego.device)
             if constrained:  # the eased plan only where it runs into nothing: braking for an obstacle stays
                 check = collision.variant(headway_s=collision.cfg.headway_s + smoother.cfg.accept_headway_s)
                 _, eased_delay = check.apply(eased, batch, plans[:, 1:], ctx.agent_valid[:, 1:])
-                clear = eased_delay.amax(-1) <= 0.0  # [B]; clear with more headway => clear with the constraint's
-                eased = torch.where(clear[:, None, None], eased, ego)
-                delay = None if delay is None else torch.where(clear[:, None], torch.zeros_like(delay), delay)
-            ego = eased
+                clear = eased_delay.amax(-1) <= 0.0  # clear with more headway => clear with the constraint's
+        if constrained and collision.cfg.after_phnn:
+            if clear is None or not bool(clear.all()):  # the un-eased plan's pass, unless no sample needs it
+                ego, delay = collision.apply(ego, batch, plans[:, 1:], ctx.agent_valid[:, 1:])
+            else:
+                delay = torch.zeros_like(ego[:, 1:, 0])
+        if eased is not None:
+            ego = torch.where(clear[:, None, None], eased, ego)
+            delay = None if delay is None else torch.where(clear[:, None], torch.zeros_like(delay), delay)
         plans = torch.cat([ego.unsqueeze(1), plans[:, 1:]], dim=1)
         # 6. poses, invalid rows zeroed
         valid = ctx.agent_valid  # [B, N]

@@ -50,7 +50,7 @@ import torch
 from torch import Tensor
 
 from nuplan_pidimt.config import CollisionGuidanceConfig, FeatureConfig
-from nuplan_pidimt.physics.phnn import interpolate_path, path_arclength, unit_vector
+from nuplan_pidimt.physics.phnn import path_arclength, place_on_path, unit_vector
 from nuplan_pidimt.schema import AgentChannel, StaticChannel
 
 
@@ -260,21 +260,15 @@ class CollisionGuidance:
             standstill = (new_s[:, -1:] < self.cfg.standstill_m) & conflict.any(-1, keepdim=True)
             new_s = torch.where(standstill, torch.zeros_like(new_s), new_s)
             total = total + (arc[:, 1:] - new_s)
-            plan = _on_path(plan, new_s)
+            plan = place_on_path(plan, new_s)
         if self.cfg.max_accel_mps2 is not None:  # acceleration envelope from the current speed
             arc, _ = path_arclength(plan[..., 0:2])
             cap = speed[:, None] * times + 0.5 * self.cfg.max_accel_mps2 * times * times  # [B, T]
             if bool((arc[:, 1:] > cap).any()):
                 new_s = retime(arc[:, 1:], (arc[:, 1:] - cap).clamp_min(0.0))
                 total = total + (arc[:, 1:] - new_s)
-                plan = _on_path(plan, new_s)
+                plan = place_on_path(plan, new_s)
         return plan, total
-
-
-def _on_path(plan: Tensor, arc_s: Tensor) -> Tensor:
-    """[B, 1 + T, 4] plan whose future frames sit at arc lengths ``arc_s`` [B, T] of its own path (frame 0 kept)."""
-    pts, hdg = interpolate_path(plan[..., 0:2], plan[..., 2:4], arc_s)
-    return torch.cat([plan[:, :1], torch.cat([pts, hdg], dim=-1)], dim=1)
 
 
 def _near_path(ego_c: Tensor, ego_r: Tensor, obs_c: Tensor, obs_r: Tensor, obs_valid: Tensor, margin_m: float,

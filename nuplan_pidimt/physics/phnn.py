@@ -131,6 +131,13 @@ def interpolate_path(xy: Tensor, cs: Tensor, s: Tensor) -> Tuple[Tensor, Tensor]
     return points, unit_vector((1.0 - f) * h0 + f * h1)
 
 
+def place_on_path(plan: Tensor, arc_s: Tensor) -> Tensor:
+    """[B, 1 + T, 4] plan (x, y, cos, sin) whose future frames sit at arc lengths ``arc_s`` [B, T] of its own path
+    (:func:`interpolate_path`; frame 0 kept): the same path, re-timed."""
+    pts, hdg = interpolate_path(plan[..., 0:2], plan[..., 2:4], arc_s)
+    return torch.cat([plan[:, :1], torch.cat([pts, hdg], dim=-1)], dim=1)
+
+
 def kinematic_path(xy: Tensor, min_turn_radius_m: float) -> Tensor:
     """Project the initial part of ego-frame paths onto what a forward-driving car can follow.
 
@@ -430,4 +437,4 @@ class PortHamiltonianGuidance(nn.Module):
 
 
 __all__ = ["PortHamiltonianGuidance", "kinematic_path", "PHNNOutput", "window_mean_accel", "future_accel_target",
-           "interpolate_path", "path_arclength", "longitudinal_speed_history", "unit_vector"]
+           "interpolate_path", "path_arclength", "longitudinal_speed_history", "unit_vector", "place_on_path"]

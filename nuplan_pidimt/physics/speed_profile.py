@@ -37,7 +37,8 @@ import torch
 from torch import Tensor
 
 from nuplan_pidimt.config import FeatureConfig, SpeedSmoothingConfig
-from nuplan_pidimt.physics.phnn import interpolate_path, path_arclength
+from nuplan_pidimt.physics.collision import retime
+from nuplan_pidimt.physics.phnn import path_arclength, place_on_path
 from nuplan_pidimt.schema import EgoChannel
 
 _PIN_WEIGHT = 1.0e4  # weight of a frame pinned to a bound on its arc length (tracking weight of the others: 1)
@@ -75,6 +76,7 @@ def smooth_arclength(ref_s: Tensor, v0: Tensor, a0: Tensor, jerk_weight: Tensor,
     lower = None if lower_s is None else lower_s.to(dtype)
     weight = torch.ones((b, t), dtype=dtype, device=ref_s.device)
     lam = jerk_weight.to(dtype).expand(b, t)  # [B, T]
+    jerk_bound = None if max_jerk is None else max_jerk.to(dtype).expand(b, t)  # [B, T]
     jerk_pin = torch.zeros_like(weight)  # weight pulling u_i to jerk_at (pinned jerks)
     jerk_at = torch.zeros_like(weight)
     s = ref_s.to(dtype)
@@ -83,14 +85,12 @@ def smooth_arclength(ref_s: Tensor, v0: Tensor, a0: Tensor, jerk_weight: Tensor,
         rhs = (m.T @ (weight * (target - free))[:, :, None]) + (jerk_pin * jerk_at)[:, :, None]  # [B, T, 1]
         u = torch.linalg.solve(lhs, rhs)[..., 0]
         s = free + u @ m.T
-        out = torch.zeros_like(s, dtype=torch.bool)
-        if max_jerk is not None:
-            bound = max_jerk.to(dtype).expand(b, t)
-            steep = (u.abs() > bound + 1e-6) & (jerk_pin == 0)
-            jerk_at = torch.where(steep, torch.sign(u) * bound, jerk_at)
+        steep = torch.zeros_like(s, dtype=torch.bool)  # newly pinned jerks
+        if jerk_bound is not None:
+            steep = (u.abs() > jerk_bound + 1e-6) & (jerk_pin == 0)
+            jerk_at = torch.where(steep, torch.sign(u) * jerk_bound, jerk_at)
             jerk_pin = torch.where(steep, torch.full_like(jerk_pin, _PIN_JERK_WEIGHT), jerk_pin)
-            out = steep
-        pin = torch.zeros_like(out)
+        pin = torch.zeros_like(steep)  # frames outside an arc-length bound
         if upper is not None:
             pin = s > upper + 1e-6
             target = torch.where(pin, upper, target)
@@ -98,15 +98,14 @@ def smooth_arclength(ref_s: Tensor, v0: Tensor, a0: Tensor, jerk_weight: Tensor,
             below = s < lower - 1e-6
             target = torch.where(below, lower, target)
             pin = pin | below
-        if not bool((out | pin).any()):
+        if not bool((steep | pin).any()):
             break
         weight = torch.where(pin, torch.full_like(weight, _PIN_WEIGHT), weight)  # pinned frames stay pinned
     s = torch.cummax(s.clamp_min(0.0), dim=1).values  # never backwards
     if lower is not None:
         s = torch.maximum(s, lower)
-    if upper is not None:  # exactly behind the bound: s'_k = min_{j >= k} min(s_j, upper_j)
-        s = torch.flip(torch.cummin(torch.flip(torch.minimum(s, upper), dims=[1]), dim=1).values, dims=[1])
-        s = s.clamp_min(0.0)
+    if upper is not None:  # exactly behind the bound: s'_k = max(0, min_{j >= k} min(s_j, upper_j))
+        s = retime(s, (s - upper).clamp_min(0.0))
     return s.to(ref_s.dtype)
 
 
@@ -122,19 +121,23 @@ class SpeedSmoother:
         self.cfg = cfg
         self.dt_s = features.future_dt_s
 
+    def _per_interval(self, num_frames: int, onset_value: float, later_value: float, dtype: torch.dtype,
+                      device: torch.device) -> Tensor:
+        """[T] ``onset_value`` for the jerk intervals starting before ``onset_s`` (``t_i = i dt``), else
+        ``later_value``."""
+        t_i = torch.arange(0, num_frames, dtype=dtype, device=device) * self.dt_s
+        return torch.where(t_i < self.cfg.onset_s - 1e-9, torch.full_like(t_i, onset_value),
+                           torch.full_like(t_i, later_value))
+
     def jerk_weights(self, num_frames: int, dtype: torch.dtype, device: torch.device) -> Tensor:
         """[T] ``lambda_i`` of the jerk intervals starting at ``t_i = i dt``."""
-        t_i = torch.arange(0, num_frames, dtype=dtype, device=device) * self.dt_s
-        onset = torch.full_like(t_i, self.cfg.onset_jerk_weight)
-        return torch.where(t_i < self.cfg.onset_s - 1e-9, onset, torch.full_like(t_i, self.cfg.jerk_weight))
+        return self._per_interval(num_frames, self.cfg.onset_jerk_weight, self.cfg.jerk_weight, dtype, device)
 
     def max_jerk(self, num_frames: int, dtype: torch.dtype, device: torch.device) -> Optional[Tensor]:
         """[T] bound on ``|u_i|``: ``onset_max_jerk_mps3`` for ``t_i < onset_s``, +inf after (None: no bound)."""
         if self.cfg.onset_max_jerk_mps3 is None:
             return None
-        t_i = torch.arange(0, num_frames, dtype=dtype, device=device) * self.dt_s
-        return torch.where(t_i < self.cfg.onset_s - 1e-9, torch.full_like(t_i, self.cfg.onset_max_jerk_mps3),
-                           torch.full_like(t_i, float("inf")))
+        return self._per_interval(num_frames, self.cfg.onset_max_jerk_mps3, float("inf"), dtype, device)
 
     def apply(self, ego_plan: Tensor, batch: Mapping[str, Tensor]) -> Tensor:
         """Re-time the ego plan along its own path.
@@ -153,8 +156,7 @@ class SpeedSmoother:
         new_s = smooth_arclength(ref, v0, a0, self.jerk_weights(t, ref.dtype, ref.device), self.dt_s, end,
                                  self.cfg.bound_iterations, lower_s=ref if self.cfg.never_slower else None,
                                  max_jerk=self.max_jerk(t, ref.dtype, ref.device))
-        pts, hdg = interpolate_path(ego_plan[..., 0:2], ego_plan[..., 2:4], new_s)
-        out = torch.cat([ego_plan[:, :1], torch.cat([pts, hdg], dim=-1)], dim=1)
+        out = place_on_path(ego_plan, new_s)
         moving = ref[:, -1] >= self.cfg.standstill_m  # [B]
         return torch.where(moving[:, None, None], out, ego_plan)
 
