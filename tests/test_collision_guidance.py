@@ -181,6 +181,30 @@ def test_solver_data_fn_sees_every_prediction() -> None:
     assert torch.equal(zeroed, torch.zeros_like(x))  # denoise-to-zero returns the (constrained) prediction
 
 
+def lone_ego(batch, speed_mps=None):
+    """A sample_plans test batch with the ego alone (heading +x, nuPlan's Pacifica box; its speed if given)."""
+    batch["agents_past"][:, 0, -1, AgentChannel.COS:AgentChannel.SIN + 1] = torch.tensor([1.0, 0.0])
+    batch["agents_past"][:, 0, -1, AgentChannel.WIDTH] = EGO_W
+    batch["agents_past"][:, 0, -1, AgentChannel.LENGTH] = EGO_L
+    if speed_mps is not None:
+        batch["agents_past"][:, 0, -1, AgentChannel.VX] = speed_mps
+        batch["agents_past"][:, 0, -1, AgentChannel.VY] = 0.0
+    batch["agents_past"][:, 1:] = 0.0
+    batch["agents_past_mask"][:, 1:] = False
+    batch["static_objects_mask"][:] = False
+    return batch
+
+
+def put_cone(batch, x_m: float) -> None:
+    """Static object 0 of every sample: a 0.5 m cone at (x_m, 0)."""
+    batch["static_objects"][:, 0, :] = 0.0
+    batch["static_objects"][:, 0, StaticChannel.X] = x_m
+    batch["static_objects"][:, 0, StaticChannel.COS] = 1.0
+    batch["static_objects"][:, 0, StaticChannel.WIDTH] = 0.5
+    batch["static_objects"][:, 0, StaticChannel.LENGTH] = 0.5
+    batch["static_objects_mask"][:, 0] = True
+
+
 def test_sample_plans_applies_it_in_the_solver_and_after_phnn() -> None:
     from test_inference_plans import FEAT as TINY, StandIn, make_batch, tiny_cfg
 
@@ -194,25 +218,14 @@ def test_sample_plans_applies_it_in_the_solver_and_after_phnn() -> None:
     plan[..., 2] = 1.0
     plan[:, 1:, :, 0] = 100.0  # neighbours far ahead
     model = StandIn(cfg, lambda x, t: model.normalizer.normalize_state(plan))
-    batch = make_batch()
-    batch["agents_past"][:, 0, -1, AgentChannel.COS:AgentChannel.SIN + 1] = torch.tensor([1.0, 0.0])
-    batch["agents_past"][:, 0, -1, AgentChannel.WIDTH] = EGO_W
-    batch["agents_past"][:, 0, -1, AgentChannel.LENGTH] = EGO_L
-    batch["agents_past"][:, 1:] = 0.0
-    batch["agents_past_mask"][:, 1:] = False
-    batch["static_objects_mask"][:] = False
+    batch = lone_ego(make_batch())
     g = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0, max_accel_mps2=None), TINY)
     off = sample_plans(model, batch, steps=3)
     on = sample_plans(model, batch, steps=3, collision=g)
     assert torch.equal(on.ego, off.ego)  # nothing in the way: bit-identical
     assert on.collision_delay is not None and float(on.collision_delay.abs().max()) == 0.0
     # a cone 9 m ahead: every sample stops before it, also after the PHNN re-timed the first frames
-    batch["static_objects"][:, 0, :] = 0.0
-    batch["static_objects"][:, 0, StaticChannel.X] = 9.0
-    batch["static_objects"][:, 0, StaticChannel.COS] = 1.0
-    batch["static_objects"][:, 0, StaticChannel.WIDTH] = 0.5
-    batch["static_objects"][:, 0, StaticChannel.LENGTH] = 0.5
-    batch["static_objects_mask"][:, 0] = True
+    put_cone(batch, 9.0)
     on = sample_plans(model, batch, steps=3, collision=g)
     front = OFFSET + EGO_L / 2
     assert float(on.ego[..., 0].max()) <= 9.0 - 0.25 - front + 1e-4

@@ -6,7 +6,7 @@ import torch
 
 from nuplan_pidimt.config import FeatureConfig, SpeedSmoothingConfig
 from nuplan_pidimt.physics.speed_profile import SpeedSmoother, jerk_response, smooth_arclength
-from nuplan_pidimt.schema import AgentChannel, EgoChannel
+from nuplan_pidimt.schema import EgoChannel
 
 FEAT = FeatureConfig(future_steps=80)
 DT = FEAT.future_dt_s
@@ -149,7 +149,7 @@ def test_sample_plans_keeps_the_eased_plan_only_where_the_collision_pass_finds_i
     from nuplan_pidimt.inference import sample_plans
     from nuplan_pidimt.model.pidimt import current_state
     from nuplan_pidimt.physics.collision import CollisionGuidance
-    from nuplan_pidimt.schema import StaticChannel
+    from test_collision_guidance import EGO_L, OFFSET, lone_ego, put_cone
 
     cfg = tiny_cfg(phnn=False)
     t_frames = TINY.future_steps  # 12 frames of 0.1 s
@@ -163,14 +163,7 @@ def test_sample_plans_keeps_the_eased_plan_only_where_the_collision_pass_finds_i
     batch["ego_current"][:] = 0.0
     batch["ego_current"][:, EgoChannel.COS] = 1.0
     batch["ego_current"][:, EgoChannel.VX] = 10.0
-    batch["agents_past"][:, 0, -1, AgentChannel.COS:AgentChannel.SIN + 1] = torch.tensor([1.0, 0.0])
-    batch["agents_past"][:, 0, -1, AgentChannel.WIDTH] = 2.297
-    batch["agents_past"][:, 0, -1, AgentChannel.LENGTH] = 5.176
-    batch["agents_past"][:, 0, -1, AgentChannel.VX] = 10.0
-    batch["agents_past"][:, 0, -1, AgentChannel.VY] = 0.0
-    batch["agents_past"][:, 1:] = 0.0
-    batch["agents_past_mask"][:, 1:] = False
-    batch["static_objects_mask"][:] = False
+    lone_ego(batch, speed_mps=10.0)
     smoother = SpeedSmoother(SpeedSmoothingConfig(enabled=True, accept_headway_s=0.0), TINY)
     off = sample_plans(model, batch, steps=2)
     on = sample_plans(model, batch, steps=2, smoother=smoother)
@@ -186,15 +179,10 @@ def test_sample_plans_keeps_the_eased_plan_only_where_the_collision_pass_finds_i
     disabled = SpeedSmoother(SpeedSmoothingConfig(enabled=False), TINY)
     assert torch.equal(sample_plans(model, batch, steps=2, smoother=disabled).ego, off.ego)
     # the collision pass runs after it: a cone just beyond the plan's own stop is still respected
-    batch["static_objects"][:, 0, :] = 0.0
-    batch["static_objects"][:, 0, StaticChannel.X] = 12.0
-    batch["static_objects"][:, 0, StaticChannel.COS] = 1.0
-    batch["static_objects"][:, 0, StaticChannel.WIDTH] = 0.5
-    batch["static_objects"][:, 0, StaticChannel.LENGTH] = 0.5
-    batch["static_objects_mask"][:, 0] = True
+    put_cone(batch, 12.0)
     g = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0, max_accel_mps2=None), TINY)
     both = sample_plans(model, batch, steps=2, collision=g, smoother=smoother)
-    front = 1.461 + 5.176 / 2
+    front = OFFSET + EGO_L / 2
     assert float(on.ego[..., 0].max()) > 12.0 - 0.25 - front + 0.01  # smoothed alone it would reach the cone
     assert float(both.ego[..., 0].max()) <= 12.0 - 0.25 - front + 1e-4
     # in the solver the constraint already made the network's path end before the cone, and the eased plan
@@ -210,7 +198,7 @@ def test_sample_plans_keeps_the_eased_plan_only_where_the_collision_pass_finds_i
     nowhere = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0, max_accel_mps2=None,
                                                         in_solver=False, after_phnn=False), TINY)
     assert torch.equal(sample_plans(model, batch, steps=2, collision=nowhere, smoother=smoother).ego, off.ego)
-    batch["static_objects"][:, 0, StaticChannel.X] = 40.0  # out of reach: the eased plan is kept as it is
+    put_cone(batch, 40.0)  # out of reach: the eased plan is kept as it is
     assert torch.allclose(sample_plans(model, batch, steps=2, collision=nowhere, smoother=smoother).ego, on.ego)
     assert torch.allclose(sample_plans(model, batch, steps=2, collision=after, smoother=smoother).ego, on.ego)
     # ... unless it must also keep 3 s of headway at 10 m/s (30 m more clearance): then the un-eased plan
