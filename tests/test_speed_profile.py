@@ -200,7 +200,10 @@ def test_sample_plans_keeps_the_eased_plan_only_where_the_collision_pass_finds_i
     assert torch.equal(sample_plans(model, batch, steps=2, collision=nowhere, smoother=smoother).ego, off.ego)
     put_cone(batch, 40.0)  # out of reach: the eased plan is kept as it is
     assert torch.allclose(sample_plans(model, batch, steps=2, collision=nowhere, smoother=smoother).ego, on.ego)
-    assert torch.allclose(sample_plans(model, batch, steps=2, collision=after, smoother=smoother).ego, on.ego)
+    kept = sample_plans(model, batch, steps=2, collision=after, smoother=smoother)
+    assert torch.allclose(kept.ego, on.ego)
+    # every sample kept its eased plan, so the un-eased plan's pass was skipped: no delay, but one is reported
+    assert kept.collision_delay is not None and float(kept.collision_delay.abs().max()) == 0.0
     # ... unless it must also keep 3 s of headway at 10 m/s (30 m more clearance): then the un-eased plan
     strict = SpeedSmoother(SpeedSmoothingConfig(enabled=True, accept_headway_s=3.0), TINY)  # the default is 1 s
     assert torch.equal(sample_plans(model, batch, steps=2, collision=after, smoother=strict).ego,
