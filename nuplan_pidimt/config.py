@@ -17,12 +17,14 @@ Tables 2 and 3 of the paper. See :func:`get_preset` and :data:`PRESETS`.
 from __future__ import annotations
 
 import dataclasses
+import math
 import typing
 from dataclasses import dataclass, field
 from typing import Any, Dict, Mapping, Optional, Tuple
 
 # Sub-path kinds a DiMT block can contain, in the order given by ModelConfig.block_order.
 SUBPATH_KINDS = ("mamba", "self_attn", "gated_mlp", "cross_attn", "moe", "mlp")
+FRAMES = ("ego", "route")  # FeatureConfig.frame
 
 
 def _check(condition: bool, message: str) -> None:
@@ -51,6 +53,15 @@ class FeatureConfig:
     agent_radius_m: float = 100.0  # [m] neighbours beyond this are dropped
     map_radius_m: float = 100.0  # [m] lanes queried within this radius of the ego
     unknown_speed_limit_mps: float = 15.0  # [m/s] used by rule components when a lane has no limit
+    # Lanes longer than this are split into pieces of equal length (each its own lane slot) before resampling to
+    # lane_points, so a 300 m curved lane keeps its shape; None = one slot per lane, whatever its length (paper).
+    lane_segment_m: Optional[float] = None
+    # Frame of every position: "ego" (the current rear axle, the paper's) or "route" (s along the route's
+    # reference line from the ego's projection, d to its left; nuplan_pidimt.features.route_frame).
+    frame: str = "ego"
+    route_back_m: float = 60.0  # [m] reference line behind the ego (frame = "route")
+    route_forward_m: float = 300.0  # [m] reference line ahead of the ego (frame = "route")
+    route_step_m: float = 1.0  # [m] station spacing of the reference line (frame = "route")
 
     def __post_init__(self) -> None:
         for name in ("past_frames", "future_steps", "num_neighbors", "num_static_objects", "num_lanes",
@@ -62,8 +73,13 @@ class FeatureConfig:
                f"FeatureConfig.num_predicted_neighbors={self.num_predicted_neighbors} must be in "
                f"[0, num_neighbors={self.num_neighbors}]")
         _check(self.lane_points >= 2, f"FeatureConfig.lane_points must be >= 2, got {self.lane_points}")
-        for name in ("past_dt_s", "future_dt_s", "agent_radius_m", "map_radius_m"):
-            _check(getattr(self, name) > 0, f"FeatureConfig.{name} must be > 0, got {getattr(self, name)}")
+        for name in ("past_dt_s", "future_dt_s", "agent_radius_m", "map_radius_m", "route_back_m",
+                     "route_forward_m", "route_step_m"):
+            v = getattr(self, name)
+            _check(math.isfinite(v) and v > 0, f"FeatureConfig.{name} must be a finite number > 0, got {v}")
+        _check(self.lane_segment_m is None or (math.isfinite(self.lane_segment_m) and self.lane_segment_m > 0),
+               f"FeatureConfig.lane_segment_m must be None or a finite number > 0, got {self.lane_segment_m}")
+        _check(self.frame in FRAMES, f"FeatureConfig.frame must be one of {FRAMES}, got {self.frame!r}")
 
     @property
     def num_agents(self) -> int:
@@ -408,10 +424,16 @@ _SMALL = ModelConfig(
     phnn=PHNNConfig(hidden_dim=64),
 )
 
+# The route-frame feature layout (FeatureConfig.frame, lane_segment_m): the scene and the plan in the curvilinear
+# frame of the route's reference line, long lanes cut into 30 m pieces. Same parameters as the ego-frame preset.
+ROUTE_FEATURES = FeatureConfig(frame="route", lane_segment_m=30.0)
+
 # Table 2 / Table 3 rows of the paper as block orders (all on the base network).
 PRESETS: Dict[str, ModelConfig] = {
     "base": _BASE,
     "small": _SMALL,
+    "base_route": _replace(_BASE, features=ROUTE_FEATURES),
+    "small_route": _replace(_SMALL, features=ROUTE_FEATURES),
     # Table 2 (ablation study)
     "dit": _replace(_BASE, block_order=("self_attn", "gated_mlp", "cross_attn", "mlp"),
                     phnn=dataclasses.replace(_BASE.phnn, enabled=False)),

@@ -109,3 +109,34 @@ def test_draws_do_not_depend_on_the_data() -> None:
     aug(b, generator=g1)
     aug(slow, generator=g2)
     assert torch.equal(g1.get_state(), g2.get_state())
+
+
+def test_route_frame_perturbs_the_ego_in_its_own_frame_and_keeps_the_scene() -> None:
+    batch = _batch()
+    x0, y0, yaw0 = 0.0, 1.5, 0.2  # the ego's current pose in the route frame (not the origin)
+    now = batch["agents_past"][:, 0, -1]
+    now[:, AgentChannel.X], now[:, AgentChannel.Y] = x0, y0
+    now[:, AgentChannel.COS], now[:, AgentChannel.SIN] = math.cos(yaw0), math.sin(yaw0)
+    cfg = AugmentConfig(probability=1.0, refit_horizon_s=2.0, future_dt_s=TINY_FEATURES.future_dt_s, frame="route")
+    aug = EgoPerturbation(cfg)
+    _, noise = aug.draw(6, torch.Generator().manual_seed(5))
+    out = aug(batch, generator=torch.Generator().manual_seed(5))
+    validate_batch(out, TINY_FEATURES, require_targets=True)
+    for key in ("lanes", "route_lanes", "static_objects"):
+        assert torch.equal(out[key], batch[key]), key
+    assert torch.equal(out["agents_past"][:, 1:], batch["agents_past"][:, 1:])  # neighbours stay
+    assert torch.equal(out["agents_past"][:, 0, :-1], batch["agents_past"][:, 0, :-1])  # the ego's history too
+    for i in range(6):
+        dx, dy, dyaw = (float(v) for v in noise[i, :3])
+        c, s = math.cos(yaw0), math.sin(yaw0)  # the offset is drawn in the ego's frame: p = p0 + R(yaw0) (dx, dy)
+        got = out["agents_past"][i, 0, -1]
+        assert float(got[AgentChannel.X]) == pytest.approx(x0 + c * dx - s * dy, abs=1e-5)
+        assert float(got[AgentChannel.Y]) == pytest.approx(y0 + s * dx + c * dy, abs=1e-5)
+        assert math.atan2(float(got[AgentChannel.SIN]), float(got[AgentChannel.COS])) == pytest.approx(
+            yaw0 + dyaw, abs=1e-5)
+        # the refitted future starts from there: frame 1 lies within one step of travel of the new position
+        first = out["agents_future"][i, 0, 0, :2]
+        speed = float(out["ego_current"][i, EgoChannel.VX])
+        assert float(torch.linalg.norm(first - got[AgentChannel.X:AgentChannel.Y + 1])) <= abs(speed) * 0.1 + 0.1
+    with pytest.raises(ValueError, match="frame"):
+        AugmentConfig(frame="frenet")

@@ -21,7 +21,10 @@ Frame: the ego rear axle at the current step (x forward, y left). Steps of :func
    last point repeats the last segment's vector); boundaries are stored as offsets from the centre point of the
    same index; traffic light one-hot from the connector's status (lanes and connectors without data: unknown).
 6. **Route lanes.** Of all lanes within the radius, those whose roadblock is on the (corrected) route, nearest
-   first, up to ``num_route_lanes``.
+   first, up to ``num_route_lanes``. With ``lane_segment_m`` set, lanes longer than that are first cut into pieces
+   of equal length (:func:`lane_pieces`) and steps 5-6 work on the pieces.
+7. **Frame.** With ``frame = "route"`` every position, heading and velocity is rewritten in the route frame
+   (:mod:`nuplan_pidimt.features.route_frame`); ``ego_current`` keeps its body-frame values.
 
 Padding is zero and masked (:mod:`nuplan_pidimt.schema`).
 """
@@ -36,6 +39,7 @@ from nuplan_pidimt.config import FeatureConfig
 from nuplan_pidimt.features.geometry import match_timestamps, points_to_local, poses_to_local, \
     vectors_to_global, vectors_to_local
 from nuplan_pidimt.features.raw import AgentKind, MapLane, ObjectFrame, RawFuture, RawScene, TrafficLight
+from nuplan_pidimt.features.route_frame import RouteFrame, RouteFrameConfig, features_to_route, targets_to_route
 from nuplan_pidimt.schema import AGENT_DIM, EGO_DIM, FUTURE_DIM, LANE_DIM, STATIC_DIM, AgentChannel, \
     EgoChannel, LaneChannel, StaticChannel
 
@@ -267,6 +271,41 @@ def lane_traffic_light(lane: MapLane, traffic_lights: Mapping[str, TrafficLight]
     return traffic_lights.get(lane.lane_id, TrafficLight.UNKNOWN)
 
 
+def split_polyline(points: np.ndarray, pieces: int) -> List[np.ndarray]:
+    """A polyline [n, 2] cut into ``pieces`` parts of equal arc length (each keeps the original vertices inside
+    it and gets interpolated end points; consecutive parts share their end point)."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if pieces <= 1 or pts.shape[0] < 2:
+        return [pts]
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    cuts = np.linspace(0.0, s[-1], pieces + 1)
+    out = []
+    for a, b in zip(cuts[:-1], cuts[1:]):
+        inner = (s > a) & (s < b)
+        ends = np.stack([np.interp([a, b], s, pts[:, 0]), np.interp([a, b], s, pts[:, 1])], axis=-1)
+        out.append(np.concatenate([ends[:1], pts[inner], ends[1:]]))
+    return out
+
+
+def lane_pieces(lane: MapLane, segment_m: Optional[float]) -> List[MapLane]:
+    """``lane`` itself, or (longer than ``segment_m``) its pieces of equal length, ids ``<id>#<k>`` (same roadblock,
+    speed limit and kind). Centreline and boundaries are cut at the same fractions of their own lengths."""
+    if segment_m is None:
+        return [lane]
+    cached = lane._pieces.get(segment_m)  # the planner keeps MapLanes across steps: cut (and resample) once
+    if cached is not None:
+        return cached
+    length = float(np.sum(np.linalg.norm(np.diff(lane.centerline, axis=0), axis=1)))
+    n = int(np.ceil(length / segment_m - 1e-9))
+    out = [lane]
+    if n > 1:
+        parts = [split_polyline(line, n) for line in (lane.centerline, lane.left_boundary, lane.right_boundary)]
+        out = [MapLane(f"{lane.lane_id}#{k}", lane.roadblock_id, parts[0][k], parts[1][k], parts[2][k],
+                       lane.speed_limit_mps, lane.is_connector) for k in range(n)]
+    lane._pieces[segment_m] = out
+    return out
+
+
 def _lane_rows(raw: RawScene, cfg: FeatureConfig) -> Dict[str, np.ndarray]:
     l_slots, r_slots, p = cfg.num_lanes, cfg.num_route_lanes, cfg.lane_points
     out = {
@@ -279,6 +318,13 @@ def _lane_rows(raw: RawScene, cfg: FeatureConfig) -> Dict[str, np.ndarray]:
     }
     origin = raw.ego.current_pose
     in_range = lanes_in_range(raw, cfg)
+    light = {id(lane): lane_traffic_light(lane, raw.traffic_lights) for _, lane in in_range}
+    if cfg.lane_segment_m is not None:  # pieces nearest first, each with its parent's traffic light
+        pieces = [(piece, id(lane)) for _, lane in in_range for piece in lane_pieces(lane, cfg.lane_segment_m)]
+        dist = polylines_distance(np.array(origin[:2]), [pc.centerline for pc, _ in pieces]) if pieces else []
+        order = sorted(range(len(pieces)), key=lambda i: (dist[i], pieces[i][0].lane_id))
+        in_range = [(float(dist[i]), pieces[i][0]) for i in order if dist[i] <= cfg.map_radius_m]
+        light.update({id(pieces[i][0]): light[pieces[i][1]] for i in order})
     route = set(raw.route_roadblock_ids)
     near = [lane for _, lane in in_range[:l_slots]]
     route_lanes = [lane for _, lane in in_range if lane.roadblock_id in route][:r_slots]
@@ -287,8 +333,7 @@ def _lane_rows(raw: RawScene, cfg: FeatureConfig) -> Dict[str, np.ndarray]:
     for lane in near + route_lanes:
         unique.setdefault(lane.lane_id + ("c" if lane.is_connector else "l"), lane)
     keys = list(unique)
-    vecs = lane_vectors([unique[k] for k in keys], [lane_traffic_light(unique[k], raw.traffic_lights) for k in keys],
-                        origin, p)
+    vecs = lane_vectors([unique[k] for k in keys], [light[id(unique[k])] for k in keys], origin, p)
     row_of = {k: i for i, k in enumerate(keys)}
 
     def key(lane: MapLane) -> str:
@@ -318,8 +363,19 @@ def _to_tensors(arrays: Mapping[str, np.ndarray]) -> Features:
     return out
 
 
-def build_features(raw: RawScene, cfg: FeatureConfig) -> Features:
+def scene_frame(raw: RawScene, cfg: FeatureConfig) -> Optional[RouteFrame]:
+    """The route frame of the scene when ``cfg.frame == "route"`` (its reference line from ``raw``), else None
+    (the ego frame). Plans of a model with a route frame map back with :meth:`RouteFrame.poses_to_ego`."""
+    if cfg.frame != "route":
+        return None
+    return RouteFrame.from_scene(raw, RouteFrameConfig(cfg.route_back_m, cfg.route_forward_m, cfg.route_step_m))
+
+
+def build_features(raw: RawScene, cfg: FeatureConfig, frame: Optional[RouteFrame] = None) -> Features:
     """The model inputs of one sample (no batch dim), exactly the input keys of :mod:`nuplan_pidimt.schema`.
+
+    Built in the ego frame (steps 1-6), then, with ``cfg.frame == "route"``, rewritten in the route frame
+    (step 7; ``frame`` when given, else :func:`scene_frame`).
 
     :raises ValueError: when the raw scene yields non-finite values (naming the feature).
     """
@@ -335,13 +391,17 @@ def build_features(raw: RawScene, cfg: FeatureConfig) -> Features:
         "static_objects_mask": static_mask,
     }
     arrays.update(_lane_rows(raw, cfg))
+    if cfg.frame == "route":  # 7. the route frame
+        features_to_route(arrays, frame if frame is not None else scene_frame(raw, cfg))
     return _to_tensors(arrays)
 
 
-def build_targets(raw: RawScene, future: RawFuture, cfg: FeatureConfig) -> Features:
+def build_targets(raw: RawScene, future: RawFuture, cfg: FeatureConfig,
+                  route: Optional[RouteFrame] = None) -> Features:
     """Training targets of one sample: ``agents_future`` [N, T, 3] (x, y, heading) of the ego and the first N-1
-    neighbour slots of :func:`build_features`, in the current ego frame, with ``agents_future_mask`` [N, T]
-    (future times matched by timestamp within half a future step; unmatched frames masked)."""
+    neighbour slots of :func:`build_features`, in the current ego frame (or the route frame, as the features),
+    with ``agents_future_mask`` [N, T] (future times matched by timestamp within half a future step; unmatched
+    frames masked)."""
     n, t = cfg.num_decoded_agents, cfg.future_steps
     poses = np.zeros((n, t, FUTURE_DIM))
     mask = np.zeros((n, t), dtype=bool)
@@ -367,7 +427,10 @@ def build_targets(raw: RawScene, future: RawFuture, cfg: FeatureConfig) -> Featu
             rows = np.array([p[1] for p in pairs], dtype=np.int64)
             poses[slots, step] = poses_to_local(frame.poses[rows], origin)
             mask[slots, step] = True
-    return _to_tensors({"agents_future": poses, "agents_future_mask": mask})
+    arrays = {"agents_future": poses, "agents_future_mask": mask}
+    if cfg.frame == "route":
+        targets_to_route(arrays, route if route is not None else scene_frame(raw, cfg))
+    return _to_tensors(arrays)
 
 
 def collate(samples: Sequence[Mapping[str, torch.Tensor]]) -> Features:

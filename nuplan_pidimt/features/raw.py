@@ -134,6 +134,7 @@ class MapLane:
         if self.speed_limit_mps is not None and not np.isfinite(self.speed_limit_mps):
             self.speed_limit_mps = None
         self._resampled: Dict[int, np.ndarray] = {}
+        self._pieces: Dict[float, List["MapLane"]] = {}  # features.builder.lane_pieces, per segment length
 
     def resampled(self, num_points: int) -> np.ndarray:
         """[3, P, 2] centreline, left, right boundary resampled by arc length in the global frame (cached: arc-length

@@ -28,7 +28,7 @@ from nuplan.planning.simulation.observation.observation_type import DetectionsTr
 from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput
 
 from nuplan_pidimt.config import FeatureConfig
-from nuplan_pidimt.features.builder import Features, build_features, build_targets
+from nuplan_pidimt.features.builder import Features, build_features, build_targets, scene_frame
 from nuplan_pidimt.features.geometry import wrap_angle
 from nuplan_pidimt.features.raw import AgentKind, EgoTrack, MapLane, ObjectFrame, RawFuture, RawScene, StaticKind, \
     TrafficLight
@@ -269,7 +269,8 @@ def features_from_scenario(scenario: AbstractScenario, iteration: int, cfg: Feat
                            with_targets: bool = True) -> Features:
     """Convenience for the training cache: inputs (+ targets) of one sample, no batch dim."""
     raw = raw_scene_from_scenario(scenario, iteration, cfg)
-    out = build_features(raw, cfg)
+    frame = scene_frame(raw, cfg)  # one reference line for inputs and targets
+    out = build_features(raw, cfg, frame)
     if with_targets:
-        out.update(targets_from_scenario(scenario, iteration, cfg, raw))
+        out.update(build_targets(raw, raw_future_from_scenario(scenario, iteration, cfg), cfg, frame))
     return out

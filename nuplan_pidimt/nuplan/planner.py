@@ -36,7 +36,7 @@ from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTr
 from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory
 
 from nuplan_pidimt.config import CollisionGuidanceConfig, FeatureConfig, SpeedSmoothingConfig
-from nuplan_pidimt.features.builder import build_features, collate, lanes_in_range, nearest_lane
+from nuplan_pidimt.features.builder import build_features, collate, lanes_in_range, nearest_lane, scene_frame
 from nuplan_pidimt.features.raw import MapLane, RawScene
 from nuplan_pidimt.features.route import RouteCorrectionConfig
 from nuplan_pidimt.features.trajectory import fallback_plan, plan_dynamics, steering_angles
@@ -307,7 +307,9 @@ class PiDiMTPlanner(AbstractPlanner):
             from nuplan_pidimt.inference import sample_plans
 
             t0 = time.perf_counter()
-            batch = {k: v.to(self._device) for k, v in collate([build_features(raw, self._features_cfg)]).items()}
+            frame = scene_frame(raw, self._features_cfg)  # None: the model plans in the ego frame
+            features = build_features(raw, self._features_cfg, frame)
+            batch = {k: v.to(self._device) for k, v in collate([features]).items()}
             self._feature_building_runtimes[-1] += time.perf_counter() - t0
             t0 = time.perf_counter()
             gen = torch.Generator(device="cpu").manual_seed(self._cfg.seed + int(current_input.iteration.index))
@@ -315,6 +317,8 @@ class PiDiMTPlanner(AbstractPlanner):
                                generator=gen, use_phnn=self._cfg.use_phnn, collision=self._collision,
                                smoother=self._smoother)
             plan = out.ego[0].detach().cpu().numpy().astype(np.float64)
+            if frame is not None:  # route frame (s, d, relative heading) -> ego frame
+                plan = frame.poses_to_ego(plan)
             self._inference_runtimes.append(time.perf_counter() - t0)
             if not np.all(np.isfinite(plan)):
                 raise PlannerFallback("non-finite model output")

@@ -9,7 +9,9 @@ For each sample, with probability ``p`` and when the ego moves (``|vx| >= min_sp
    horizon (C2-smooth join); headings follow the quintic's tangent;
 3. re-centre the whole scene into the perturbed ego frame (every position, heading and vector of agents,
    static objects, lanes, route lanes and futures), set the ego's current frame and ``ego_current`` to the
-   perturbed state, and re-zero padded rows.
+   perturbed state, and re-zero padded rows. In the route frame (``AugmentConfig.frame = "route"``) the
+   perturbation is drawn in the ego's own frame at its current route-frame pose, and the scene is not moved: only
+   the ego's current frame, ``ego_current`` and the refitted future change.
 
 Samples that are not augmented are returned bit-identical. All random draws come from ``generator`` and their
 number does not depend on the data, so a run is reproducible and resumable.
@@ -49,6 +51,9 @@ class AugmentConfig:
     ay_range_mps2: float = 0.1
     refit_horizon_s: float = 2.0  # [s] part of the ego future replaced by the quintic
     future_dt_s: float = 0.1  # [s] spacing of agents_future frames (FeatureConfig.future_dt_s)
+    # FeatureConfig.frame of the batches: "ego" re-centres the scene into the perturbed ego frame (step 3);
+    # "route" keeps the route frame and moves only the ego's current state (perturbation in its own frame).
+    frame: str = "ego"
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.probability <= 1.0:
@@ -57,6 +62,8 @@ class AugmentConfig:
                      "ax_range_mps2", "ay_range_mps2"):
             if getattr(self, name) < 0:
                 raise ValueError(f"AugmentConfig.{name} must be >= 0, got {getattr(self, name)}")
+        if self.frame not in ("ego", "route"):
+            raise ValueError(f"AugmentConfig.frame must be 'ego' or 'route', got {self.frame!r}")
         if self.future_dt_s <= 0 or self.refit_horizon_s < 2 * self.future_dt_s:
             raise ValueError(f"AugmentConfig needs refit_horizon_s >= 2 * future_dt_s > 0, got "
                              f"{self.refit_horizon_s}, {self.future_dt_s}")
@@ -159,6 +166,11 @@ class EgoPerturbation:
         dtype = ego.dtype
         origin = noise[:, 0:2].to(dtype)  # [S, 2] perturbed position in the old frame
         yaw = noise[:, 2].to(dtype)  # [S]
+        if cfg.frame == "route":  # the ego's current pose is not the origin: perturb it in its own frame
+            now = s["agents_past"][:, 0, -1]
+            yaw0 = torch.atan2(now[:, AgentChannel.SIN], now[:, AgentChannel.COS])
+            origin = now[:, AgentChannel.X:AgentChannel.Y + 1] + _rotate(origin, torch.cos(yaw0), torch.sin(yaw0))
+            yaw = yaw0 + yaw
         cos, sin = torch.cos(yaw), torch.sin(yaw)
         vel_body = ego[:, EgoChannel.VX:EgoChannel.VY + 1] + noise[:, 3:5].to(dtype)  # [S, 2]
         acc_body = ego[:, EgoChannel.AX:EgoChannel.AY + 1] + noise[:, 5:7].to(dtype)
@@ -191,6 +203,16 @@ class EgoPerturbation:
         fut[:, 0, :n, 0] = pos[:, 0].to(fut.dtype)
         fut[:, 0, :n, 1] = pos[:, 1].to(fut.dtype)
         fut[:, 0, :n, FutureChannel.HEADING] = heading.to(fut.dtype)
+
+        if cfg.frame == "route":  # 3'. the scene stays in the route frame; the ego's current frame moves
+            ap = s["agents_past"]
+            ap[:, 0, -1, AgentChannel.X:AgentChannel.Y + 1] = origin
+            ap[:, 0, -1, AgentChannel.COS] = cos
+            ap[:, 0, -1, AgentChannel.SIN] = sin
+            ap[:, 0, -1, AgentChannel.VX:AgentChannel.VY + 1] = _rotate(vel_body, cos, sin)
+            ego[:, EgoChannel.VX:EgoChannel.VY + 1] = vel_body
+            ego[:, EgoChannel.AX:EgoChannel.AY + 1] = acc_body
+            return zero_invalid(s)
 
         # --- 3. re-centre everything into the perturbed ego frame -------------------------------------------------
         fut[..., 0:2] = _to_frame(fut[..., 0:2], origin, cos, sin)

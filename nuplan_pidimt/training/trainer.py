@@ -316,7 +316,7 @@ class Trainer:
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
 
         # 5. augmentation and RNGs owned by the run (their states are checkpointed)
-        aug_cfg = replace(cfg.augment, future_dt_s=model_cfg.features.future_dt_s)
+        aug_cfg = replace(cfg.augment, future_dt_s=model_cfg.features.future_dt_s, frame=model_cfg.features.frame)
         self.augment = EgoPerturbation(aug_cfg) if aug_cfg.enabled else None
         gen_device = self.device if self.device.type == "cuda" else torch.device("cpu")
         self.loss_gen = torch.Generator(device=gen_device).manual_seed(cfg.seed * 1000 + 1 + self.rank)
