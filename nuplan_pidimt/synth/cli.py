@@ -3,6 +3,10 @@
 Example::
 
     pidimt synth --out /data/synth --seed 0 --split-sizes train=56,val=42,test=42
+    # a training set on the training world families, another seed; plus the held-out generalisation split:
+    pidimt synth --out /data/synth_div --seed 5 --families grid,arterial,curvy,skewed \\
+        --split-sizes train=300,val=0,test=0
+    pidimt synth --out /data/synth --split-sizes train=56,val=42,test=42,gen=42   # or: --gen-size 42
     export NUPLAN_DATA_ROOT=/data/synth NUPLAN_MAPS_ROOT=/data/synth/maps NUPLAN_DATA_STORE=local
     python nuplan/planning/script/run_simulation.py +simulation=closed_loop_nonreactive_agents \\
         planner=idm_planner worker=sequential \\
@@ -16,7 +20,8 @@ import sys
 import time
 from typing import Dict, List, Optional
 
-from nuplan_pidimt.synth.benchmark import SPLITS, generate_benchmark
+from nuplan_pidimt.synth.benchmark import ALL_SPLITS, DEFAULT_SPLIT_SIZES, GEN_SPLIT, generate_benchmark
+from nuplan_pidimt.synth.maps.families import DEFAULT_FAMILIES, FAMILIES, GEN_FAMILIES, check_families
 
 
 def parse_split_sizes(text: str) -> Dict[str, int]:
@@ -30,8 +35,8 @@ def parse_split_sizes(text: str) -> Dict[str, int]:
             raise ValueError(f"--split-sizes item {item!r} is not NAME=COUNT")
         name, count = item.split("=", 1)
         name = name.strip()
-        if name not in SPLITS:
-            raise ValueError(f"--split-sizes: unknown split {name!r} (expected {', '.join(SPLITS)})")
+        if name not in ALL_SPLITS:
+            raise ValueError(f"--split-sizes: unknown split {name!r} (expected {', '.join(ALL_SPLITS)})")
         try:
             value = int(count)
         except ValueError:
@@ -52,17 +57,35 @@ def main(argv: Optional[List[str]] = None) -> int:
                         help="simulate exactly N logs per split and keep every tagged scenario "
                              "(instead of filling --split-sizes)")
     parser.add_argument("--split-sizes", default=None,
-                        help="scenarios per split, e.g. train=56,val=42,test=42 (the default)")
+                        help="scenarios per split, e.g. train=56,val=42,test=42 (the default); a split left out "
+                             "or of size 0 is not written; add gen=N for the held-out generalisation split")
+    parser.add_argument("--gen-size", type=int, default=None,
+                        help="also write the gen split with N scenarios (same as adding gen=N to --split-sizes)")
+    families_help = "; ".join(f"{f.name}{' (held out)' if f.held_out else ''}" for f in FAMILIES.values())
+    parser.add_argument("--families", default=",".join(DEFAULT_FAMILIES),
+                        help="comma-separated world families of the train/val/test towns (location k gets the "
+                             f"k-th, cyclically; default {','.join(DEFAULT_FAMILIES)}). Families: {families_help}")
+    parser.add_argument("--gen-families", default=",".join(GEN_FAMILIES),
+                        help=f"held-out families of the gen towns (default {','.join(GEN_FAMILIES)})")
     args = parser.parse_args(argv)
     try:
         sizes = parse_split_sizes(args.split_sizes) if args.split_sizes else None
         if args.logs is not None and args.logs < 1:
             raise ValueError(f"--logs must be >= 1, got {args.logs}")
+        if args.gen_size is not None:
+            if args.gen_size < 0:
+                raise ValueError(f"--gen-size must be >= 0, got {args.gen_size}")
+            sizes = dict(DEFAULT_SPLIT_SIZES if sizes is None else sizes)
+            sizes[GEN_SPLIT] = args.gen_size
+        families = check_families([f.strip() for f in args.families.split(",") if f.strip()], held_out=False)
+        gen_families = check_families([f.strip() for f in args.gen_families.split(",") if f.strip()],
+                                      held_out=True)
     except ValueError as err:
         print(f"pidimt synth: {err}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    results = generate_benchmark(args.out, seed=args.seed, split_sizes=sizes, logs=args.logs)
+    results = generate_benchmark(args.out, seed=args.seed, split_sizes=sizes, logs=args.logs, families=families,
+                                 gen_families=gen_families)
     dt = time.perf_counter() - t0
     for name, res in results.items():
         counts = res.counts()

@@ -27,12 +27,18 @@ inside the drivable area.
 
 Left-hand traffic: ``TownConfig(drive_on_left=True)`` mirrors the finished town (see :func:`mirror_to_left_hand`);
 off by default for every city, Singapore included.
+
+World families (:data:`FAMILIES`, see ``docs/synth_families.md``): named range sets (``grid`` = ``TownConfig()``,
+``arterial``, ``curvy``, ``skewed`` for training; ``skewed_arterial``, ``twisty_skewed`` held out for the ``gen``
+split) that switch on the opt-in knobs: sheared / rotated lattices, 3-leg junctions, bends, wide fast roads. The
+knobs' defaults draw nothing from the generator, so ``TownConfig()`` towns are unchanged, byte for byte.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Tuple
+import zlib
+from dataclasses import dataclass, field, replace
+from typing import Dict, List, Optional, Sequence, Set, Tuple
 
 import numpy as np
 from shapely.geometry import MultiPoint, Polygon
@@ -68,6 +74,23 @@ class TownConfig:
     step_m: float = 1.0  # baseline / boundary sampling
     drive_on_left: bool = False  # mirror the town into left-hand traffic (as in Singapore); see mirror_to_left_hand
     spawn_step_m: float = 10.0
+    # --- opt-in variety (see the world families below); the defaults draw nothing and change nothing ---
+    # Lattice shape: angle between the two lattice axes (90 = rectangular) and rotation of the whole lattice;
+    # a shear is drawn from one of the (lo, hi) ranges, picked at random.
+    shear_deg: Tuple[Tuple[float, float], ...] = ((90.0, 90.0),)
+    rotation_deg: Tuple[float, float] = (0.0, 0.0)
+    skew_setback_power: float = 1.0  # set-back factor (90 deg / tightest arm gap) ** power, for sharp arms
+    drop_inner_edge_prob: float = 0.0  # chance per inner road to be left out (3-leg signalised junctions)
+    ring_speed_limits_mps: Optional[Tuple[float, ...]] = None  # ring-road speeds (default: speed_limits_mps)
+    # Bends: a fraction of the roads get a smooth lateral offset (modes sin(pi k s/L) sin(pi s/L), zero value and
+    # slope at both ends) of the given amplitude, reduced until every lane baseline keeps >= bend_min_radius_m.
+    bend_prob: float = 0.0
+    bend_amplitude_m: Tuple[float, float] = (0.0, 0.0)
+    bend_modes: Tuple[int, ...] = (1, 2, 3)
+    bend_min_radius_m: float = 15.0
+    # Add connectors until every lane is reachable from every other (roads of >= 3 lanes can leave a lane index
+    # that only straight movements enter); the grid family's towns are connected without it.
+    connect_lane_graph: bool = False
 
     def __post_init__(self) -> None:
         if self.nx < 3 or self.ny < 3:
@@ -82,6 +105,18 @@ class TownConfig:
             raise ValueError("TownConfig lane counts must be >= 1")
         if self.step_m <= 0 or self.spawn_step_m <= 0:
             raise ValueError("TownConfig.step_m and spawn_step_m must be > 0")
+        for lo, hi in self.shear_deg:
+            if not 30.0 <= lo <= hi <= 150.0:
+                raise ValueError(f"TownConfig.shear_deg ranges must lie in [30, 150] deg, got {(lo, hi)}")
+        if not self.bend_modes or min(self.bend_modes) < 1 or not 0.0 <= self.bend_prob <= 1.0:
+            raise ValueError("TownConfig.bend_modes must be >= 1 and bend_prob in [0, 1]")
+        if self.bend_amplitude_m[0] > self.bend_amplitude_m[1] or self.bend_min_radius_m < 10.0:
+            raise ValueError("TownConfig.bend_amplitude_m must be increasing and bend_min_radius_m >= 10 m")
+
+    @property
+    def lattice_is_default(self) -> bool:
+        """True when the lattice is rectangular and unrotated (the original draw order applies)."""
+        return self.shear_deg == ((90.0, 90.0),) and self.rotation_deg == (0.0, 0.0)
 
 
 # Road surfaces of the two directions overlap by this much across the centre line [m], so that resampled
@@ -234,12 +269,90 @@ def build_town(location: str, seed: int, config: Optional[TownConfig] = None, ve
         _build_edge(cfg, rng, b, nodes, arms, e, w, median)
     for n in nodes:
         _build_junction(cfg, rng, b, n, arms, edges, w, median)
+    if cfg.connect_lane_graph:
+        _connect_lane_graph(b)
     b.finish_roadblock_connectors()
     if cfg.drive_on_left:
         centre_x = float(np.mean([n.center[0] for n in nodes]))
         mirror_to_left_hand(smap, centre_x)
     _spawn_points(cfg, smap)
     return smap
+
+
+def _connect_lane_graph(b: _Builder) -> None:
+    """Make the lane graph strongly connected: a lane that cannot be reached from the first lane gets a copy of a
+    connector entering its neighbour lane (same exit lane, turn, stop lines and phase), a lane that cannot reach it
+    a copy of one leaving its neighbour; repeated until none is left (straight / taper copies first)."""
+    m = b.m
+    root = min(m.lanes)
+
+    def reach(forward: bool) -> set:
+        seen, todo = {root}, [root]
+        while todo:
+            for nxt in (m.successors(todo.pop()) if forward else m.predecessors(todo.pop())):
+                if nxt not in seen:
+                    seen.add(nxt)
+                    todo.append(nxt)
+        return seen
+
+    def neighbours(lane: mm.Lane) -> List[int]:
+        fids = m.roadblocks[lane.roadblock_fid].lane_fids
+        return [fids[i] for i in (lane.lane_index - 1, lane.lane_index + 1) if 0 <= i < len(fids)]
+
+    for _ in range(4 * len(m.lanes)):
+        added = False
+        for forward in (True, False):
+            seen = reach(forward)
+            for fid in sorted(set(m.lanes) - seen):
+                lane = m.lanes[fid]
+                cands = [m.lane_connectors[c] for n in neighbours(lane)
+                         for c in (m.lanes[n].predecessor_fids if forward else m.lanes[n].successor_fids)]
+                cands = [c for c in cands if (c.exit_lane_fid if forward else c.entry_lane_fid) in seen]
+                if not cands:
+                    continue
+                c = min(cands, key=lambda c: (c.turn_type != mm.TURN_STRAIGHT, c.fid))
+                src, dst = (c.exit_lane_fid, fid) if forward else (fid, c.entry_lane_fid)
+                _copy_connector(b, c, src, dst)
+                added = True
+                break
+            if added:
+                break
+        if not added:
+            return
+    raise AssertionError(f"map {m.name}: lane graph could not be connected")
+
+
+def _copy_connector(b: _Builder, like: mm.LaneConnector, src: int, dst: int) -> int:
+    """A connector src -> dst in the intersection (phase, stop lines) of ``like``."""
+    m = b.m
+    cf = b.connector(src, dst, like.turn_type, like.speed_limit_mps, like.intersection_fid)
+    conn = m.lane_connectors[cf]
+    inter = m.intersections[like.intersection_fid]
+    inter.connector_fids.append(cf)
+    for phase in inter.traffic_light_phases:
+        if like.fid in phase:
+            phase.append(cf)
+    # stop lines sit on the exit lane: those of src's other connectors into this intersection
+    for other in m.lanes[src].successor_fids:
+        o = m.lane_connectors[other]
+        if other == cf or o.intersection_fid != like.intersection_fid:
+            continue
+        for sf in o.traffic_light_stop_line_fids:
+            if sf not in conn.traffic_light_stop_line_fids:
+                conn.traffic_light_stop_line_fids.append(sf)
+                m.stop_polygons[sf].connector_fids.append(cf)
+        for sf in o.stop_sign_fids:
+            if sf not in conn.stop_sign_fids:
+                conn.stop_sign_fids.append(sf)
+                m.stop_polygons[sf].connector_fids.append(cf)
+    for cw in m.crosswalks.values():
+        if like.fid in cw.crossed_lane_fids and cw.polygon.intersects(conn.polygon):
+            cw.crossed_lane_fids.append(cf)
+    pad = 1.5 if inter.kind in ("signalised", "tee") else 0.5
+    if not inter.polygon.buffer(0.01).contains(conn.polygon.buffer(0.3 if pad > 1.0 else 0.0)):
+        inter.polygon = geo.as_polygon(unary_union([inter.polygon, conn.polygon.buffer(pad, join_style=2)])
+                                       .convex_hull, f"intersection {inter.fid}")
+    return cf
 
 
 def _mirror_xy(points: np.ndarray, axis_x: float) -> np.ndarray:
@@ -312,6 +425,15 @@ def _layout(cfg: TownConfig, rng: np.random.Generator, origin: np.ndarray
     """Lattice nodes without corners; edges between lattice neighbours; corner curves between border nodes."""
     sx = float(rng.uniform(*cfg.block_m))
     sy = float(rng.uniform(*cfg.block_m))
+    # Lattice axes (x: angle rot, y: angle rot + shear); the rectangular default keeps the original draws.
+    rot, shear = 0.0, math.pi / 2.0
+    skewed = not cfg.lattice_is_default
+    if skewed:
+        lo, hi = cfg.shear_deg[int(rng.integers(len(cfg.shear_deg)))]
+        shear = math.radians(float(rng.uniform(lo, hi)))
+        rot = math.radians(float(rng.uniform(*cfg.rotation_deg)))
+    ax, ay = sx * geo.unit(rot), sy * geo.unit(rot + shear)
+    shift = -np.min([i * ax + j * ay for i in (0, cfg.nx - 1) for j in (0, cfg.ny - 1)], axis=0)
     grid: Dict[Tuple[int, int], int] = {}
     nodes: List[_Node] = []
     corners = {(0, 0), (cfg.nx - 1, 0), (0, cfg.ny - 1), (cfg.nx - 1, cfg.ny - 1)}
@@ -320,14 +442,16 @@ def _layout(cfg: TownConfig, rng: np.random.Generator, origin: np.ndarray
             if (i, j) in corners:
                 continue
             border = i in (0, cfg.nx - 1) or j in (0, cfg.ny - 1)
-            c = origin + np.array([i * sx, j * sy]) + rng.uniform(-cfg.node_jitter_m, cfg.node_jitter_m, 2)
+            lattice = shift + i * ax + j * ay if skewed else np.array([i * sx, j * sy])
+            c = origin + lattice + rng.uniform(-cfg.node_jitter_m, cfg.node_jitter_m, 2)
             grid[(i, j)] = len(nodes)
             nodes.append(_Node(len(nodes), c, "tee" if border else "signal4"))
     arms: List[_Arm] = []
     edges: List[_Edge] = []
 
     def add_edge(na: int, ang_a: float, nb: int, ang_b: float, ring: bool) -> None:
-        e = _Edge(len(edges), -1, -1, ring, float(rng.choice(cfg.speed_limits_mps)))
+        speeds = cfg.ring_speed_limits_mps if ring and cfg.ring_speed_limits_mps else cfg.speed_limits_mps
+        e = _Edge(len(edges), -1, -1, ring, float(rng.choice(speeds)))
         for node, ang, start in ((na, ang_a, True), (nb, ang_b, False)):
             arms.append(_Arm(node, ang, e.idx, start))
             nodes[node].arms.append(len(arms) - 1)
@@ -335,10 +459,11 @@ def _layout(cfg: TownConfig, rng: np.random.Generator, origin: np.ndarray
         edges.append(e)
 
     jit = math.radians(cfg.arm_jitter_deg)
+    dropped = _dropped_inner_edges(cfg, rng, grid) if cfg.drop_inner_edge_prob > 0.0 else set()
     for (i, j), na in sorted(grid.items()):
         for di, dj in ((1, 0), (0, 1)):
             nb = grid.get((i + di, j + dj))
-            if nb is None:
+            if nb is None or (na, nb) in dropped:
                 continue
             d = nodes[nb].center - nodes[na].center
             ang = math.atan2(d[1], d[0])
@@ -351,6 +476,9 @@ def _layout(cfg: TownConfig, rng: np.random.Generator, origin: np.ndarray
         vi = (ci, 1 if cj == 0 else ny - 2)  # vertical neighbour on the corner's column
         ang_h = math.pi if ci == 0 else 0.0
         ang_v = -math.pi / 2 if cj == 0 else math.pi / 2
+        if skewed:
+            ang_h = geo.wrap_angle(rot + (math.pi if ci == 0 else 0.0))
+            ang_v = geo.wrap_angle(rot + shear + (math.pi if cj == 0 else 0.0))
         add_edge(grid[hi], ang_h, grid[vi], ang_v, True)
     # Tee stems: the arm that is not on the ring.
     for n in nodes:
@@ -389,6 +517,49 @@ def _layout(cfg: TownConfig, rng: np.random.Generator, origin: np.ndarray
     return nodes, arms, edges
 
 
+def _dropped_inner_edges(cfg: TownConfig, rng: np.random.Generator, grid: Dict[Tuple[int, int], int]
+                         ) -> Set[Tuple[int, int]]:
+    """Lattice edges (node a, node b) between two 4-arm junctions to leave out, each with probability
+    ``drop_inner_edge_prob``; both junctions keep >= 3 arms and the lattice (with its corner curves) stays
+    connected."""
+    pairs = []
+    degree: Dict[int, int] = {n: 0 for n in grid.values()}
+    for (i, j), na in sorted(grid.items()):
+        for di, dj in ((1, 0), (0, 1)):
+            nb = grid.get((i + di, j + dj))
+            if nb is not None:
+                pairs.append((na, nb))
+                degree[na] += 1
+                degree[nb] += 1
+    nx, ny = cfg.nx, cfg.ny
+    corner_links = [(grid[(1, 0)], grid[(0, 1)]), (grid[(nx - 2, 0)], grid[(nx - 1, 1)]),
+                    (grid[(1, ny - 1)], grid[(0, ny - 2)]), (grid[(nx - 2, ny - 1)], grid[(nx - 1, ny - 2)])]
+    dropped: Set[Tuple[int, int]] = set()
+
+    def connected(without: set) -> bool:
+        adj: Dict[int, List[int]] = {n: [] for n in degree}
+        for a, b in pairs + corner_links:
+            if (a, b) not in without:
+                adj[a].append(b)
+                adj[b].append(a)
+        seen, todo = {pairs[0][0]}, [pairs[0][0]]
+        while todo:
+            for nb in adj[todo.pop()]:
+                if nb not in seen:
+                    seen.add(nb)
+                    todo.append(nb)
+        return len(seen) == len(degree)
+
+    for na, nb in pairs:
+        if degree[na] < 4 or degree[nb] < 4:  # border nodes (tees) and already dropped junctions keep theirs
+            continue
+        if rng.uniform() < cfg.drop_inner_edge_prob and connected(dropped | {(na, nb)}):
+            dropped.add((na, nb))
+            degree[na] -= 1
+            degree[nb] -= 1
+    return dropped
+
+
 def _half_width_m(e: _Edge, w: float, median: float) -> float:
     """Widest half-width of an edge's lanes (centre line to outer lane edge) [m]."""
     return median / 2.0 + w * max(max(e.fwd.lane_counts), max(e.bwd.lane_counts))
@@ -402,6 +573,8 @@ def _set_setbacks(cfg: TownConfig, rng: np.random.Generator, nodes: List[_Node],
         angs = sorted(arms[a].angle_rad % (2 * math.pi) for a in n.arms)
         gaps = [(angs[(k + 1) % len(angs)] - angs[k]) % (2 * math.pi) for k in range(len(angs))]
         skew = max(1.0, math.radians(90.0) / max(min(gaps), 0.3))  # tighter corners -> larger set-back
+        if cfg.skew_setback_power != 1.0:
+            skew = skew ** cfg.skew_setback_power
         for a in n.arms:
             arms[a].setback_m = hw + cfg.crosswalk_width_m * (n.kind == "signal4") + radius * skew
 
@@ -423,8 +596,13 @@ def _build_edge(cfg: TownConfig, rng: np.random.Generator, b: _Builder, nodes: L
     pa = nodes[aa.node].center + aa.setback_m * geo.unit(aa.angle_rad)
     pb = nodes[ab.node].center + ab.setback_m * geo.unit(ab.angle_rad)
     e.centerline = geo.bezier(pa, aa.angle_rad, pb, ab.angle_rad + math.pi, cfg.step_m)
-    length = geo.polyline_length_m(e.centerline)
     hw_out = _half_width_m(e, w, median) + cfg.shoulder_m
+    if cfg.bend_prob > 0.0 and not (e.fwd.carpark or e.bwd.carpark):
+        # the innermost lane centre keeps bend_min_radius_m; the inner walkway edge stays a valid offset
+        r_req = max(cfg.bend_min_radius_m + _half_width_m(e, w, median) - w / 2.0,
+                    hw_out + cfg.walkway_width_m + 3.0)
+        e.centerline = _bend(cfg, rng, e.centerline, r_req)
+    length = geo.polyline_length_m(e.centerline)
     for side in ("fwd", "bwd"):
         spec: _DirSpec = getattr(e, side)
         cl = _dir_centerline(e, side)
@@ -483,6 +661,29 @@ def _build_edge(cfg: TownConfig, rng: np.random.Generator, b: _Builder, nodes: L
             b.m.walkways[f] = mm.Walkway(f, geo.strip_polygon(geo.offset(cl, inner), geo.offset(cl, outer)), wl)
     if not e.ring and rng.uniform() < cfg.midblock_crosswalk_prob:
         _midblock_crosswalk(cfg, b, e, hw_out, length)
+
+
+def _bend(cfg: TownConfig, rng: np.random.Generator, cl: np.ndarray, min_radius_m: float) -> np.ndarray:
+    """With probability ``bend_prob``, the centre line shifted sideways by ``a sin(pi k u) sin(pi u)^2``
+    (u = s / length, k from ``bend_modes``): a C-bend (k = 1), S-bend (k = 2) or more, with zero offset, slope
+    and curvature change at both ends, so mouths and junctions stay as laid out. The amplitude (at most 15 % of
+    the length) shrinks until the centre line's radius is >= ``min_radius_m`` everywhere."""
+    if rng.uniform() >= cfg.bend_prob:
+        return cl
+    k = int(rng.choice(cfg.bend_modes))
+    length = geo.polyline_length_m(cl)
+    amp = min(float(rng.uniform(*cfg.bend_amplitude_m)), 0.15 * length) * (1.0 if rng.uniform() < 0.5 else -1.0)
+    u = geo.arc_lengths(cl) / length
+    shape = np.sin(math.pi * k * u) * np.sin(math.pi * u) ** 2
+    shape[0] = shape[-1] = 0.0
+    for _ in range(16):
+        bent = geo.offset(cl, amp * shape)
+        if geo.min_radius_m(bent) >= min_radius_m:
+            out = geo.resample(bent, cfg.step_m)
+            out[0], out[-1] = cl[0], cl[-1]
+            return out
+        amp *= 0.8
+    return cl
 
 
 def _midblock_crosswalk(cfg: TownConfig, b: _Builder, e: _Edge, hw_out: float, length: float) -> None:
@@ -580,7 +781,9 @@ def _build_junction(cfg: TownConfig, rng: np.random.Generator, b: _Builder, node
     conn_fids: List[int] = []
     # U-turns only into >= 2 lanes (a U-turn into one lane would be tighter than any car turns); at least one
     # per signalised intersection where possible.
-    eligible = [ai for ai in node.arms if len(_approach(edges[arms[ai].edge], arms[ai])[1]) >= 2] if signal else []
+    # Also wide enough that the U-turn radius is >= 3.6 m (always so in the grid family: median + 2 lanes >= 7.6 m).
+    eligible = [ai for ai in node.arms if len(_approach(edges[arms[ai].edge], arms[ai])[1]) >= 2
+                and median + len(_approach(edges[arms[ai].edge], arms[ai])[1]) * w >= 7.2] if signal else []
     uturn_arms = {ai for ai in eligible if rng.uniform() < cfg.uturn_prob}
     if eligible and not uturn_arms:
         uturn_arms = {eligible[0]}
@@ -603,10 +806,12 @@ def _build_junction(cfg: TownConfig, rng: np.random.Generator, b: _Builder, node
                 k = min(len(incoming), len(outgoing))
                 pairs = [(incoming[i], outgoing[i]) for i in range(k)]
                 pairs += [(incoming[-1], outgoing[i]) for i in range(k, len(outgoing))]
-            elif turn == mm.TURN_LEFT:
-                pairs = [(incoming[0], outgoing[0])]
+            elif turn == mm.TURN_LEFT:  # into the nearest lane; also the next one on roads of >= 3 lanes, so
+                pairs = [(incoming[0], outgoing[0])]  # that middle lanes are reached (never in the grid family)
+                pairs += [(incoming[0], outgoing[1])] if len(outgoing) >= 3 else []
             elif turn == mm.TURN_RIGHT:
                 pairs = [(incoming[-1], outgoing[-1])]
+                pairs += [(incoming[-1], outgoing[-2])] if len(outgoing) >= 3 else []
             else:
                 pairs = [(incoming[0], outgoing[-1])]
             speed = min(e.speed_mps, edges[out_arm.edge].speed_mps)
@@ -629,6 +834,27 @@ def _build_junction(cfg: TownConfig, rng: np.random.Generator, b: _Builder, node
                     conn_fids.append(cf)
                     conns_by_arm_turn.setdefault((ai, turn), []).append(cf)
                     break
+    # Outgoing lanes that no movement enters (e.g. the middle of three lanes leaving a tee along its stem, reached
+    # only by turns) get a connector of the movement into their arm, straight first, from the lane that turn
+    # leaves (the grid family never has such lanes).
+    reached = {m.lane_connectors[c].entry_lane_fid for c in conn_fids}
+    for aj in node.arms:
+        _, outgoing = _approach(edges[arms[aj].edge], arms[aj])
+        for i, dst in enumerate(outgoing):
+            sources = sorted((ai for ai in node.arms if ai != aj and (ai, aj) in movements),
+                             key=lambda ai: movements[(ai, aj)] != mm.TURN_STRAIGHT)
+            if dst in reached or not sources:
+                continue
+            ai = sources[0]
+            incoming, _ = _approach(edges[arms[ai].edge], arms[ai])
+            turn = movements[(ai, aj)]
+            src = {mm.TURN_LEFT: incoming[0], mm.TURN_RIGHT: incoming[-1]}.get(
+                turn, incoming[min(i, len(incoming) - 1)])
+            speed = min(edges[arms[ai].edge].speed_mps, edges[arms[aj].edge].speed_mps)
+            cf = b.connector(src, dst, turn, speed, ifid)
+            conn_fids.append(cf)
+            conns_by_arm_turn.setdefault((ai, turn), []).append(cf)
+            reached.add(dst)
     # Stop lines: traffic-light (signalised) on every approach lane, stop signs on the tee's stem.
     for ai in node.arms:
         arm = arms[ai]
@@ -667,6 +893,10 @@ def _build_junction(cfg: TownConfig, rng: np.random.Generator, b: _Builder, node
     pieces = [MultiPoint([tuple(p) for p in mouths]).convex_hull]
     pieces += [m.lane_connectors[f].polygon.buffer(1.5, join_style=2) for f in conn_fids]
     poly = geo.as_polygon(unary_union(pieces).convex_hull.buffer(0.3, join_style=2), f"intersection {ifid}")
+    crosswalks = [m.crosswalks[f].polygon for f in range(ifid + 1, b._next) if f in m.crosswalks]
+    if any(not poly.contains(cw) for cw in crosswalks):  # sharply skewed arms: the hull of the mouths cuts them
+        pieces += crosswalks
+        poly = geo.as_polygon(unary_union(pieces).convex_hull.buffer(0.3, join_style=2), f"intersection {ifid}")
     phases: List[List[int]] = []
     if signal:
         phases = _phases(node, arms, conns_by_arm_turn)
@@ -703,3 +933,125 @@ def default_maps(seed: int, locations: Sequence[str] = mm.LOCATIONS,
                  config: Optional[TownConfig] = None) -> List[mm.SynthMap]:
     """One town per location, seeds derived from ``seed`` (location k gets ``seed * 10 + k``)."""
     return [build_town(loc, seed * 10 + k, config) for k, loc in enumerate(locations)]
+
+
+# --------------------------------------------------------------------------------------------- world families
+def _kmh(*speeds_kmh: float) -> Tuple[float, ...]:
+    return tuple(round(v / 3.6, 2) for v in speeds_kmh)
+
+
+def _varied(**ranges) -> TownConfig:
+    """A family's town config: the given ranges, lane graph connected (see ``TownConfig.connect_lane_graph``)."""
+    return TownConfig(connect_lane_graph=True, **ranges)
+
+
+@dataclass(frozen=True)
+class WorldFamily:
+    """A named range set for towns: lattice sizes to pick from and a :class:`TownConfig` whose ranges
+    :func:`build_town` samples. ``held_out`` families are never drawn for train / val / test, only for the
+    ``gen`` (generalisation) split."""
+
+    name: str
+    description: str
+    config: TownConfig
+    nx: Tuple[int, ...] = (4,)
+    ny: Tuple[int, ...] = (3,)
+    held_out: bool = False
+
+    def sample_config(self, seed: int) -> TownConfig:
+        """The town config for one town seed (lattice size drawn from a generator of its own)."""
+        if len(self.nx) == 1 and len(self.ny) == 1 and (self.nx[0], self.ny[0]) == (self.config.nx, self.config.ny):
+            return self.config
+        rng = np.random.default_rng([int(seed) & 0xFFFFFFFF, zlib.crc32(self.name.encode())])
+        return replace(self.config, nx=int(rng.choice(self.nx)), ny=int(rng.choice(self.ny)))
+
+
+_FAMILY_LIST = (
+    WorldFamily("grid", "the original town: jittered 4 x 3 lattice, 1-2 lanes, 25-35 mph, nearly straight roads",
+                TownConfig()),
+    WorldFamily(
+        "arterial", "wide multi-lane arterials: 2-4 lanes on the ring at 60-90 km/h, 1-3 inside at 40-60 km/h, "
+        "lanes 3.4-3.9 m, long blocks (220-300 m), gentle C/S bends (radius >= 150 m), frequent lane drops",
+        _varied(block_m=(220.0, 300.0), node_jitter_m=10.0, arm_jitter_deg=5.0, lane_width_m=(3.4, 3.9),
+                median_m=(2.0, 4.0), corner_radius_m=(12.0, 16.0), ring_lanes=(2, 3, 4), inner_lanes=(1, 2, 3),
+                speed_limits_mps=_kmh(40, 50, 60), ring_speed_limits_mps=_kmh(60, 70, 80, 90),
+                merge_split_prob=0.7, taper_m=(45.0, 60.0), bend_prob=0.5, bend_amplitude_m=(4.0, 14.0),
+                bend_modes=(1, 2), bend_min_radius_m=150.0),
+        nx=(4, 5), ny=(3,)),
+    WorldFamily(
+        "curvy", "winding streets: most roads with C/S/double-S bends down to 15 m lane radius, 1-2 lanes of "
+        "2.9-3.5 m, 20-50 km/h",
+        _varied(block_m=(150.0, 210.0), node_jitter_m=10.0, arm_jitter_deg=8.0, lane_width_m=(2.9, 3.5),
+                median_m=(0.5, 2.0), ring_lanes=(1, 2), inner_lanes=(1, 2), speed_limits_mps=_kmh(20, 30, 40),
+                ring_speed_limits_mps=_kmh(40, 50), merge_split_prob=0.25, bend_prob=0.85,
+                bend_amplitude_m=(8.0, 25.0), bend_modes=(1, 2, 3, 4), bend_min_radius_m=15.0),
+        nx=(4,), ny=(3,)),
+    WorldFamily(
+        "skewed", "sheared, rotated lattices: arms 54-126 deg apart, some 3-leg signalised junctions, 1-3 lanes "
+        "of 3.0-3.8 m, 30-60 km/h",
+        _varied(block_m=(160.0, 220.0), node_jitter_m=12.0, arm_jitter_deg=8.0, lane_width_m=(3.0, 3.8),
+                shear_deg=((62.0, 80.0), (100.0, 118.0)), rotation_deg=(-45.0, 45.0), skew_setback_power=1.5,
+                drop_inner_edge_prob=0.35, ring_lanes=(1, 2), inner_lanes=(1, 2, 3),
+                speed_limits_mps=_kmh(30, 40, 50, 60)),
+        nx=(4, 5), ny=(3, 4)),
+    # --- held out for the gen split: combinations and ranges the training families never draw
+    WorldFamily(
+        "skewed_arterial", "held out: skewed, rotated lattice with 3-4-lane arterials (lanes 3.7-4.0 m) at "
+        "90-110 km/h, gentle bends (radius >= 120 m), lane drops on most roads",
+        _varied(block_m=(240.0, 320.0), node_jitter_m=12.0, arm_jitter_deg=6.0, lane_width_m=(3.7, 4.0),
+                median_m=(2.0, 4.0), corner_radius_m=(12.0, 16.0), shear_deg=((65.0, 80.0), (100.0, 115.0)),
+                rotation_deg=(-60.0, 60.0), skew_setback_power=1.5, ring_lanes=(3, 4), inner_lanes=(2, 3),
+                speed_limits_mps=_kmh(50, 60, 70), ring_speed_limits_mps=_kmh(90, 100, 110),
+                merge_split_prob=0.8, taper_m=(45.0, 60.0), bend_prob=0.7, bend_amplitude_m=(5.0, 16.0),
+                bend_modes=(1, 2, 3), bend_min_radius_m=120.0),
+        nx=(4,), ny=(3,), held_out=True),
+    WorldFamily(
+        "twisty_skewed", "held out: winding roads (lane radius >= 15 m) on a sharply sheared lattice (arms "
+        "about 45-135 deg apart), narrow 2.7-3.0 m lanes, many 3-leg junctions and lane drops, 20-50 km/h",
+        _varied(block_m=(170.0, 230.0), node_jitter_m=4.0, arm_jitter_deg=2.0, lane_width_m=(2.7, 3.0),
+                median_m=(0.5, 1.5), shear_deg=((48.0, 58.0), (122.0, 132.0)), rotation_deg=(-90.0, 90.0),
+                skew_setback_power=1.5, drop_inner_edge_prob=0.5, ring_lanes=(1, 2), inner_lanes=(1, 2),
+                speed_limits_mps=_kmh(20, 30, 40, 50), merge_split_prob=0.6, bend_prob=0.8,
+                bend_amplitude_m=(8.0, 25.0), bend_modes=(1, 2, 3, 4), bend_min_radius_m=15.0),
+        nx=(4, 5), ny=(3, 4), held_out=True),
+)
+#: All world families by name.
+FAMILIES: Dict[str, WorldFamily] = {f.name: f for f in _FAMILY_LIST}
+#: The family of the default benchmark (train / val / test of ``pidimt synth`` without ``--families``).
+DEFAULT_FAMILIES: Tuple[str, ...] = ("grid",)
+TRAIN_FAMILIES: Tuple[str, ...] = tuple(f.name for f in _FAMILY_LIST if not f.held_out)
+GEN_FAMILIES: Tuple[str, ...] = tuple(f.name for f in _FAMILY_LIST if f.held_out)
+
+
+def check_families(names: Sequence[str], held_out: bool) -> Tuple[str, ...]:
+    """``names`` as a tuple after checking that they exist and are (``held_out``) / are not held out."""
+    names = tuple(names)
+    if not names:
+        raise ValueError("no world family given")
+    for n in names:
+        if n not in FAMILIES:
+            raise ValueError(f"unknown world family {n!r}; expected some of {', '.join(FAMILIES)}")
+        if FAMILIES[n].held_out != held_out:
+            which = "held out for the gen split" if FAMILIES[n].held_out else "a training family"
+            raise ValueError(f"world family {n!r} is {which}; "
+                             f"{'gen' if held_out else 'train / val / test'} families are: "
+                             f"{', '.join(GEN_FAMILIES if held_out else TRAIN_FAMILIES)}")
+    return names
+
+
+def family_town(family: str, location: str, seed: int) -> mm.SynthMap:
+    """One town of a world family (the ``grid`` family gives exactly ``build_town(location, seed)``)."""
+    fam = FAMILIES[family]
+    name = None if family == "grid" else f"{family}-{location}-{seed}"
+    return build_town(location, seed, fam.sample_config(seed), name=name)
+
+
+def family_maps(seed: int, families: Sequence[str] = DEFAULT_FAMILIES, locations: Sequence[str] = mm.LOCATIONS,
+                town_seeds: Optional[Sequence[int]] = None) -> List[mm.SynthMap]:
+    """One town per location; location k gets family ``families[k % len(families)]`` and town seed
+    ``town_seeds[k]`` (default ``seed * 10 + k``, as :func:`default_maps`). ``family_maps(s)`` equals
+    ``default_maps(s)``. The devkit resolves maps by location, so one maps root holds at most four towns."""
+    if not families:
+        raise ValueError("family_maps: no family given")
+    seeds = [seed * 10 + k for k in range(len(locations))] if town_seeds is None else list(town_seeds)
+    return [family_town(families[k % len(families)], loc, seeds[k]) for k, loc in enumerate(locations)]

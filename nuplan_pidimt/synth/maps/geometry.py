@@ -5,7 +5,7 @@ All points are (N, 2) float64 arrays in metres; headings [rad] counter-clockwise
 from __future__ import annotations
 
 import math
-from typing import Tuple
+from typing import Tuple, Union
 
 import numpy as np
 from shapely.geometry import Polygon
@@ -69,13 +69,17 @@ def resample(points: np.ndarray, step_m: float) -> np.ndarray:
     return out
 
 
-def offset(points: np.ndarray, lateral_m: float) -> np.ndarray:
-    """Polyline shifted by ``lateral_m`` [m] to the left (negative: right) along vertex normals.
+def offset(points: np.ndarray, lateral_m: Union[float, np.ndarray]) -> np.ndarray:
+    """Polyline shifted by ``lateral_m`` [m] to the left (negative: right) along vertex normals; ``lateral_m`` is
+    one number or one per vertex (N,).
 
     Valid while ``|lateral_m|`` is below the radius of curvature (checked by the map tests).
     """
-    if lateral_m == 0.0:
-        return points.copy()
+    if np.ndim(lateral_m) == 0:
+        if lateral_m == 0.0:
+            return points.copy()
+    else:
+        lateral_m = np.asarray(lateral_m, dtype=np.float64)[:, None]
     h = vertex_headings(points)
     normals = np.stack([-np.sin(h), np.cos(h)], axis=1)
     return points + lateral_m * normals
