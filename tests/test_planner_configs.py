@@ -35,8 +35,9 @@ def test_repo_config_matches_the_packaged_copy(name):
     assert repo.read_text() == (PKG_PLANNERS / f"{name}.yaml").read_text()
 
 
-def test_search_path_plugin_targets_the_config_package():
+def test_search_path_plugin_targets_the_config_package(tmp_path, monkeypatch):
     pytest.importorskip("hydra")
+    monkeypatch.setenv("NUPLAN_PIDIMT_CONFIG_DIR", str(tmp_path / "none"))  # no split registry (tests/test_splits.py)
     from hydra.core.config_search_path import ConfigSearchPath  # noqa: F401
     from hydra._internal.config_search_path_impl import ConfigSearchPathImpl
 

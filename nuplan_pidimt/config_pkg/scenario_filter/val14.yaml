@@ -1,0 +1,8 @@
+# Placeholder for scenario_filter=val14 (Val14), which this package does not ship: the published file belongs to
+# another project. `pidimt splits import /path/to/<its file>.yaml` registers it in the per-user registry
+# ($NUPLAN_PIDIMT_CONFIG_DIR or ~/.config/nuplan_pidimt), which hydra searches before this file. Until then any
+# devkit script given scenario_filter=val14 stops with that instruction (when it resolves its config, or at the
+# latest when it builds the filter).
+_target_: nuplan_pidimt.splits.split_not_imported
+name: val14
+not_imported: ${pidimt_split_not_imported:val14}
