@@ -1,14 +1,20 @@
 """Benchmarks, printed as JSON lines (``pidimt bench ...``).
 
 ``pidimt bench model --preset NAME --steps N [--threads T] [--repeats R] [--warmup W] [--seed S] [--order K]
-[--no-phnn]``
+[--no-phnn] [--collision] [--smoothing] [--agents N]``
     Times one planning call, :func:`nuplan_pidimt.inference.sample_plans` on a batch of 1 (scene encoder +
     DPM-Solver++ with ``N`` steps (+1 denoise-to-zero call) + PHNN guidance when the preset enables it), on
     :func:`nuplan_pidimt.schema.random_batch` inputs of the schema's shapes, model in eval mode with random
     initial weights. Warm-up calls are excluded. Prints one line::
 
         {"preset", "params", "steps", "threads", "median_ms", "p90_ms", "cpu_median_ms", "repeats", "phnn",
-         "order", "torch"}
+         "collision", "smoothing", "agents", "order", "torch"}
+
+    ``--agents N`` makes the scene a crowd: ``N`` neighbour agents (the preset's ``num_neighbors`` replaced by
+    ``N``), every one of them valid, scattered around the ego as :func:`~nuplan_pidimt.schema.random_batch`
+    places them (tens of metres); ``agents`` in the line is the number of valid neighbours. Compare
+    ``--collision --agents 30`` with ``--collision --agents 300`` in the same session to see how the collision
+    constraint scales with crowds.
 
     ``median_ms`` / ``p90_ms`` are wall-clock; ``cpu_median_ms`` is the process CPU time of a call summed over
     threads (less sensitive to other processes competing for the cores, but not immune).
@@ -59,10 +65,12 @@ def _set_threads(threads: Optional[int]) -> int:
 
 def bench_model(preset: str, steps: int, threads: Optional[int] = None, repeats: int = 20, warmup: int = 3,
                 seed: int = 0, order: Optional[int] = None, use_phnn: Optional[bool] = None,
-                collision: bool = False, smoothing: bool = False) -> Dict[str, object]:
+                collision: bool = False, smoothing: bool = False, agents: Optional[int] = None) -> Dict[str, object]:
     """One planning call's latency; see the module docstring. ``collision``: with the collision constraint
     (``CollisionGuidanceConfig`` defaults, as ``planner=pidimt`` runs it) on the random scene; ``smoothing``: with
-    the speed smoothing (``SpeedSmoothingConfig`` defaults)."""
+    the speed smoothing (``SpeedSmoothingConfig`` defaults); ``agents``: a crowd of that many valid neighbours."""
+    import dataclasses
+
     from nuplan_pidimt.config import CollisionGuidanceConfig, SpeedSmoothingConfig
     from nuplan_pidimt.inference import sample_plans
     from nuplan_pidimt.model.pidimt import PiDiMT
@@ -72,12 +80,23 @@ def bench_model(preset: str, steps: int, threads: Optional[int] = None, repeats:
 
     if steps < 1 or repeats < 1 or warmup < 0:
         raise ValueError(f"need steps >= 1, repeats >= 1, warmup >= 0; got {steps}, {repeats}, {warmup}")
+    if agents is not None and agents < 1:
+        raise ValueError(f"--agents must be >= 1, got {agents}")
     n_threads = _set_threads(threads)
     torch.manual_seed(seed)
     cfg = get_preset(preset)
+    if agents is not None:
+        f = cfg.features
+        cfg = dataclasses.replace(cfg, features=dataclasses.replace(
+            f, num_neighbors=agents, num_predicted_neighbors=min(f.num_predicted_neighbors, agents),
+            max_vulnerable_agents=min(f.max_vulnerable_agents, agents)))
     model = PiDiMT(cfg).eval()
     batch = random_batch(cfg.features, batch_size=1, generator=torch.Generator().manual_seed(seed),
                          with_targets=False)
+    if agents is not None:  # the crowd: every agent slot valid over the whole history (ego at the origin)
+        crowd = random_batch(cfg.features, batch_size=1, generator=torch.Generator().manual_seed(seed + 2),
+                             with_targets=False, fill=1.0)
+        batch["agents_past"], batch["agents_past_mask"] = crowd["agents_past"], crowd["agents_past_mask"]
     gen = torch.Generator().manual_seed(seed + 1)
     guard = CollisionGuidance(CollisionGuidanceConfig(enabled=True), cfg.features) if collision else None
     smoother = SpeedSmoother(SpeedSmoothingConfig(enabled=True), cfg.features) if smoothing else None
@@ -92,6 +111,7 @@ def bench_model(preset: str, steps: int, threads: Optional[int] = None, repeats:
             "threads": n_threads, **timing, "repeats": repeats,
             "phnn": model.phnn is not None and use_phnn is not False, "collision": collision,
             "smoothing": smoothing,
+            "agents": int(batch["agents_past_mask"][0, 1:, -1].sum()),
             "order": cfg.sampler.order if order is None else order, "torch": torch.__version__}
 
 
@@ -163,6 +183,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="with the collision constraint (CollisionGuidanceConfig defaults, as planner=pidimt)")
     m.add_argument("--smoothing", action="store_true",
                    help="with the speed smoothing (SpeedSmoothingConfig defaults, as planner=pidimt)")
+    m.add_argument("--agents", type=int, default=None,
+                   help="a crowd of this many valid neighbour agents (default: the preset's scene, 70%% valid)")
     s = sub.add_parser("scan", help="speed of the Mamba selective-scan back-ends")
     s.add_argument("--preset", default="base", choices=sorted(PRESETS))
     s.add_argument("--batch", type=int, default=1)
@@ -178,7 +200,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         if args.what == "model":
             print(json.dumps(bench_model(args.preset, args.steps, args.threads, args.repeats, args.warmup,
                                          args.seed, args.order, False if args.no_phnn else None,
-                                         args.collision, args.smoothing)), flush=True)
+                                         args.collision, args.smoothing, args.agents)), flush=True)
         else:
             for line in bench_scan(args.preset, args.batch, args.threads, args.repeats, args.warmup):
                 print(json.dumps(line), flush=True)

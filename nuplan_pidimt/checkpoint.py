@@ -152,6 +152,26 @@ def _check_state(path: PathLike, name: str, state: Any) -> Dict[str, Tensor]:
     return state
 
 
+def _some(keys: List[str], n: int = 10) -> str:
+    return f"{keys[:n]}{' ...' if len(keys) > n else ''} ({len(keys)})"
+
+
+def _mismatch(own: Mapping[str, Tensor], state: Mapping[str, Tensor]) -> List[str]:
+    """What keeps ``state`` from strict-loading into a module whose state dict is ``own`` (empty: nothing)."""
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    mis_shaped = sorted(k for k in set(own) & set(state) if tuple(own[k].shape) != tuple(state[k].shape))
+    parts = []
+    if missing:
+        parts.append(f"missing keys {_some(missing)}")
+    if unexpected:
+        parts.append(f"unexpected keys {_some(unexpected)}")
+    if mis_shaped:
+        parts.append("shape mismatch " + ", ".join(
+            f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}" for k in mis_shaped[:5]))
+    return parts
+
+
 def load_checkpoint_with_state(path: PathLike) -> Tuple[Checkpoint, Optional[Dict[str, Any]]]:
     """Like :func:`load_checkpoint`, also returning the training state (``None`` if the file has none)."""
     payload = _read_payload(path)
@@ -163,6 +183,16 @@ def load_checkpoint_with_state(path: PathLike) -> Tuple[Checkpoint, Optional[Dic
     ema = payload.get("ema_state_dict")
     if ema is not None:
         ema = _check_state(path, "ema_state_dict", ema)
+        # both sets of weights describe one network: a key in one and not the other is a damaged file, whichever
+        # of them a loader would use
+        only_raw, only_ema = sorted(set(state_dict) - set(ema)), sorted(set(ema) - set(state_dict))
+        if only_raw or only_ema:
+            parts = []
+            if only_raw:
+                parts.append(f"state_dict has keys the ema_state_dict lacks {_some(only_raw)}")
+            if only_ema:
+                parts.append(f"state_dict misses keys the ema_state_dict has {_some(only_ema)}")
+            raise CheckpointError(path, "raw and EMA weights do not match: " + "; ".join(parts))
     norm_stats = payload["norm_stats"]
     if not isinstance(norm_stats, dict):
         raise CheckpointError(path, f"norm_stats must be a dict, got {type(norm_stats).__name__}")
@@ -175,7 +205,8 @@ def load_checkpoint_with_state(path: PathLike) -> Tuple[Checkpoint, Optional[Dic
 def load_checkpoint(path: PathLike) -> Checkpoint:
     """Read a checkpoint with ``torch.load(weights_only=True)`` and validate its structure.
 
-    :raises CheckpointError: file missing, empty, corrupt, not ours, or an incompatible model config.
+    :raises CheckpointError: file missing, empty, corrupt, not ours, an incompatible model config, or raw and EMA
+        weights with different keys.
     """
     return load_checkpoint_with_state(path)[0]
 
@@ -186,7 +217,8 @@ def build_model(ckpt: Checkpoint, use_ema: bool = True, device: Union[str, torch
 
     :param use_ema: load the EMA weights when the checkpoint has them (the raw weights otherwise).
     :param path: only used to name the file in errors (defaults to ``ckpt.source_path`` or ``<checkpoint>``).
-    :raises CheckpointError: naming missing / unexpected / mis-shaped keys when weights and config disagree.
+    :raises CheckpointError: naming missing / unexpected / mis-shaped keys when weights and config disagree; both
+        the raw and the EMA weights must fit, whichever is loaded (a damaged file is refused either way).
     """
     from nuplan_pidimt.model.pidimt import PiDiMT  # local: the model package may be heavy to import
 
@@ -197,20 +229,11 @@ def build_model(ckpt: Checkpoint, use_ema: bool = True, device: Union[str, torch
     except (ValueError, TypeError) as e:
         raise CheckpointError(where, f"model config cannot build a network: {e}") from e
     own = model.state_dict()
-    missing = sorted(set(own) - set(state))
-    unexpected = sorted(set(state) - set(own))
-    mis_shaped = sorted(k for k in set(own) & set(state) if tuple(own[k].shape) != tuple(state[k].shape))
-    if missing or unexpected or mis_shaped:
-        parts = []
-        if missing:
-            parts.append(f"missing keys {missing[:10]}{' ...' if len(missing) > 10 else ''} ({len(missing)})")
-        if unexpected:
-            parts.append(f"unexpected keys {unexpected[:10]}{' ...' if len(unexpected) > 10 else ''} "
-                         f"({len(unexpected)})")
-        if mis_shaped:
-            parts.append("shape mismatch " + ", ".join(
-                f"{k}: file {tuple(state[k].shape)} vs model {tuple(own[k].shape)}" for k in mis_shaped[:5]))
-        raise CheckpointError(where, "weights do not match the model config: " + "; ".join(parts))
+    for name, weights in (("state_dict", ckpt.state_dict), ("ema_state_dict", ckpt.ema_state_dict)):
+        parts = _mismatch(own, weights) if weights is not None else []
+        if parts:
+            which = "" if ckpt.ema_state_dict is None else f" ({name})"
+            raise CheckpointError(where, f"weights{which} do not match the model config: " + "; ".join(parts))
     model.load_state_dict(state, strict=True)
     if ckpt.norm_stats:
         try:

@@ -14,6 +14,10 @@ SUBCOMMANDS = {
     "cache": ("nuplan_pidimt.training.cache", "build the training feature cache (hydra app)"),
     "train": ("nuplan_pidimt.training.train", "train Pi-DiMT on a feature cache (hydra app)"),
     "bench": ("nuplan_pidimt.bench", "benchmarks: `pidimt bench model --preset base --steps 10`"),
+    "render": ("nuplan_pidimt.viz.render", "pictures of simulated scenarios: `pidimt render RUN_DIR --failed`"),
+    "plot": ("nuplan_pidimt.viz.plot", "plots of runs: `pidimt plot control RUN_DIR [RUN_DIR ...]`"),
+    "splits": ("nuplan_pidimt.splits", "register benchmark scenario filters: `pidimt splits import val14_split.yaml`"),
+    "table": ("nuplan_pidimt.nuplan.table1", "run / collect the Table 1 grid (splits x planners x NR, R)"),
 }
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 import typing
 from dataclasses import dataclass, field
 from typing import Any, Dict, Mapping, Optional, Tuple
@@ -30,6 +31,42 @@ FRAMES = ("ego", "route")  # FeatureConfig.frame
 def _check(condition: bool, message: str) -> None:
     if not condition:
         raise ValueError(message)
+
+
+def check_number(owner: str, name: str, value: Any, low: Optional[float] = None, high: Optional[float] = None, *,
+                 low_open: bool = False, high_open: bool = False, integer: bool = False,
+                 optional: bool = False) -> None:
+    """``owner.name`` must be a real number in ``[low, high]`` (``(`` / ``)`` where ``low_open`` / ``high_open``;
+    either end may be None), else a ValueError naming the field, the range and the value.
+
+    Never a bool, a string, NaN or +-inf (``x < 0``-style checks are false for NaN); an integer (``int`` or a
+    numpy integer, not ``1.5`` nor ``2.0``) when ``integer``; None is allowed when ``optional``.
+    """
+    if value is None and optional:
+        return
+    if integer:
+        ok = isinstance(value, numbers.Integral) and not isinstance(value, bool)
+    else:
+        ok = isinstance(value, numbers.Real) and not isinstance(value, bool) and math.isfinite(value)
+    if ok and low is not None:
+        ok = value > low if low_open else value >= low
+    if ok and high is not None:
+        ok = value < high if high_open else value <= high
+    if not ok:
+        parts = []
+        if low is not None:
+            parts.append(f"{'>' if low_open else '>='} {low:g}")
+        if high is not None:
+            parts.append(f"{'<' if high_open else '<='} {high:g}")
+        kind = "an integer" if integer else "a finite number"
+        rng = (" " + " and ".join(parts)) if parts else ""
+        raise ValueError(f"{owner}.{name} must be {kind}{rng}{' or None' if optional else ''}, got {value!r}")
+
+
+def check_bool(owner: str, name: str, value: Any, optional: bool = False) -> None:
+    """``owner.name`` must be ``True`` or ``False`` (or None when ``optional``): ``"yes"``, ``1`` are refused."""
+    if not (isinstance(value, bool) or (optional and value is None)):
+        raise ValueError(f"{owner}.{name} must be true or false{' or None' if optional else ''}, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -111,8 +148,9 @@ class MambaConfig:
     scan_backend: str = "auto"  # auto | sequential | cuda
 
     def __post_init__(self) -> None:
-        _check(self.d_state >= 1 and self.d_conv >= 1 and self.expand >= 1,
-               f"MambaConfig sizes must be >= 1, got d_state={self.d_state} d_conv={self.d_conv} expand={self.expand}")
+        for name in ("d_state", "d_conv", "expand"):
+            check_number("MambaConfig", name, getattr(self, name), 1, integer=True)
+        check_number("MambaConfig", "dt_rank", self.dt_rank, 0, integer=True)
         _check(self.scan_backend in ("auto", "sequential", "cuda"),
                f"MambaConfig.scan_backend must be auto|sequential|cuda, got {self.scan_backend!r}")
 
@@ -132,12 +170,15 @@ class MoEConfig:
     dispatch: str = "auto"  # auto (index on CPU, dense on GPU) | index | dense
 
     def __post_init__(self) -> None:
-        _check(self.num_shallow_experts >= 1, f"MoEConfig.num_shallow_experts must be >= 1, "
-                                              f"got {self.num_shallow_experts}")
-        _check(self.num_deep_experts >= 0, f"MoEConfig.num_deep_experts must be >= 0, got {self.num_deep_experts}")
+        check_number("MoEConfig", "num_shallow_experts", self.num_shallow_experts, 1, integer=True)
+        check_number("MoEConfig", "num_deep_experts", self.num_deep_experts, 0, integer=True)
+        check_number("MoEConfig", "top_k", self.top_k, integer=True)
         _check(1 <= self.top_k <= self.num_shallow_experts,
                f"MoEConfig.top_k={self.top_k} must be in [1, num_shallow_experts={self.num_shallow_experts}]")
-        _check(self.gate_noise_std >= 0, f"MoEConfig.gate_noise_std must be >= 0, got {self.gate_noise_std}")
+        check_number("MoEConfig", "deep_layers", self.deep_layers, 1, integer=True)
+        for name in ("shallow_hidden_ratio", "deep_hidden_ratio"):
+            check_number("MoEConfig", name, getattr(self, name), 0, low_open=True)
+        check_number("MoEConfig", "gate_noise_std", self.gate_noise_std, 0)
         _check(self.dispatch in ("auto", "index", "dense"),
                f"MoEConfig.dispatch must be auto|index|dense, got {self.dispatch!r}")
 
@@ -154,13 +195,15 @@ class DiffusionConfig:
     ego_loss_weight: float = 1.0  # alpha in loss = neighbours + alpha * ego
 
     def __post_init__(self) -> None:
+        check_number("DiffusionConfig", "beta_min", self.beta_min, 0, low_open=True)
+        check_number("DiffusionConfig", "beta_max", self.beta_max, 0, low_open=True)
         _check(0 < self.beta_min < self.beta_max, f"DiffusionConfig needs 0 < beta_min < beta_max, "
                                                   f"got {self.beta_min}, {self.beta_max}")
-        _check(0 < self.t_min < 1, f"DiffusionConfig.t_min must be in (0, 1), got {self.t_min}")
+        check_number("DiffusionConfig", "t_min", self.t_min, 0, 1, low_open=True, high_open=True)
         _check(self.objective in ("x0", "eps"), f"DiffusionConfig.objective must be x0|eps, got {self.objective!r}")
         _check(self.t_schedule in ("uniform", "logit_normal"),
                f"DiffusionConfig.t_schedule must be uniform|logit_normal, got {self.t_schedule!r}")
-        _check(self.ego_loss_weight >= 0, f"DiffusionConfig.ego_loss_weight must be >= 0, got {self.ego_loss_weight}")
+        check_number("DiffusionConfig", "ego_loss_weight", self.ego_loss_weight, 0)
 
 
 @dataclass(frozen=True)
@@ -173,9 +216,10 @@ class SamplerConfig:
     spacing: str = "logSNR"  # logSNR | time_uniform
 
     def __post_init__(self) -> None:
-        _check(self.steps >= 1, f"SamplerConfig.steps must be >= 1, got {self.steps}")
-        _check(self.order in (1, 2, 3), f"SamplerConfig.order must be 1, 2 or 3, got {self.order}")
-        _check(self.temperature >= 0, f"SamplerConfig.temperature must be >= 0, got {self.temperature}")
+        check_number("SamplerConfig", "steps", self.steps, 1, integer=True)
+        _check(not isinstance(self.order, bool) and self.order in (1, 2, 3),
+               f"SamplerConfig.order must be 1, 2 or 3, got {self.order!r}")
+        check_number("SamplerConfig", "temperature", self.temperature, 0)
         _check(self.spacing in ("logSNR", "time_uniform"),
                f"SamplerConfig.spacing must be logSNR|time_uniform, got {self.spacing!r}")
 
@@ -212,21 +256,19 @@ class CollisionGuidanceConfig:
     skip_behind: str = "centre"
 
     def __post_init__(self) -> None:
-        _check(self.margin_m >= 0, f"CollisionGuidanceConfig.margin_m must be >= 0, got {self.margin_m}")
+        own = "CollisionGuidanceConfig"
+        for name in ("enabled", "in_solver", "after_phnn", "constant_velocity_others", "constant_velocity_decoded",
+                     "static_objects"):
+            check_bool(own, name, getattr(self, name))
+        for name in ("margin_m", "headway_s", "standstill_m", "ego_rear_axle_to_center_m"):
+            check_number(own, name, getattr(self, name), 0)
         _check(self.skip_behind in ("centre", "rear"),
                f"CollisionGuidanceConfig.skip_behind must be centre|rear, got {self.skip_behind!r}")
-        _check(self.headway_s >= 0, f"CollisionGuidanceConfig.headway_s must be >= 0, got {self.headway_s}")
-        _check(self.horizon_s > 0, f"CollisionGuidanceConfig.horizon_s must be > 0, got {self.horizon_s}")
-        _check(self.standstill_m >= 0, f"CollisionGuidanceConfig.standstill_m must be >= 0, got {self.standstill_m}")
-        _check(self.max_accel_mps2 is None or self.max_accel_mps2 > 0,
-               f"CollisionGuidanceConfig.max_accel_mps2 must be > 0 or None, got {self.max_accel_mps2}")
-        _check(self.delay_exponent >= 1,
-               f"CollisionGuidanceConfig.delay_exponent must be >= 1, got {self.delay_exponent}")
-        _check(self.iterations >= 1, f"CollisionGuidanceConfig.iterations must be >= 1, got {self.iterations}")
-        _check(self.circles_per_box >= 1,
-               f"CollisionGuidanceConfig.circles_per_box must be >= 1, got {self.circles_per_box}")
-        _check(self.ego_rear_axle_to_center_m >= 0, "CollisionGuidanceConfig.ego_rear_axle_to_center_m must be "
-                                                    f">= 0, got {self.ego_rear_axle_to_center_m}")
+        check_number(own, "horizon_s", self.horizon_s, 0, low_open=True)
+        check_number(own, "max_accel_mps2", self.max_accel_mps2, 0, low_open=True, optional=True)
+        check_number(own, "delay_exponent", self.delay_exponent, 1)
+        check_number(own, "iterations", self.iterations, 1, integer=True)
+        check_number(own, "circles_per_box", self.circles_per_box, 1, integer=True)
 
 
 @dataclass(frozen=True)
@@ -256,17 +298,15 @@ class SpeedSmoothingConfig:
     accept_headway_s: float = 1.0
 
     def __post_init__(self) -> None:
-        _check(self.onset_s >= 0, f"SpeedSmoothingConfig.onset_s must be >= 0, got {self.onset_s}")
-        _check(self.onset_jerk_weight > 0,
-               f"SpeedSmoothingConfig.onset_jerk_weight must be > 0, got {self.onset_jerk_weight}")
-        _check(self.jerk_weight > 0, f"SpeedSmoothingConfig.jerk_weight must be > 0, got {self.jerk_weight}")
-        _check(self.onset_max_jerk_mps3 is None or self.onset_max_jerk_mps3 > 0,
-               f"SpeedSmoothingConfig.onset_max_jerk_mps3 must be > 0 or None, got {self.onset_max_jerk_mps3}")
-        _check(self.bound_iterations >= 1,
-               f"SpeedSmoothingConfig.bound_iterations must be >= 1, got {self.bound_iterations}")
-        _check(self.standstill_m >= 0, f"SpeedSmoothingConfig.standstill_m must be >= 0, got {self.standstill_m}")
-        _check(self.accept_headway_s >= 0,
-               f"SpeedSmoothingConfig.accept_headway_s must be >= 0, got {self.accept_headway_s}")
+        own = "SpeedSmoothingConfig"
+        check_bool(own, "enabled", self.enabled)
+        check_bool(own, "never_slower", self.never_slower)
+        for name in ("onset_s", "standstill_m", "accept_headway_s"):
+            check_number(own, name, getattr(self, name), 0)
+        for name in ("onset_jerk_weight", "jerk_weight"):
+            check_number(own, name, getattr(self, name), 0, low_open=True)
+        check_number(own, "onset_max_jerk_mps3", self.onset_max_jerk_mps3, 0, low_open=True, optional=True)
+        check_number(own, "bound_iterations", self.bound_iterations, 1, integer=True)
 
 
 @dataclass(frozen=True)
@@ -301,12 +341,16 @@ class PHNNConfig:
     remainder: str = "translate"
 
     def __post_init__(self) -> None:
-        _check(self.mass_kg > 0, f"PHNNConfig.mass_kg must be > 0, got {self.mass_kg}")
-        _check(self.num_steps >= 1, f"PHNNConfig.num_steps must be >= 1, got {self.num_steps}")
-        _check(self.step_dt_s > 0, f"PHNNConfig.step_dt_s must be > 0, got {self.step_dt_s}")
-        _check(self.awavg_window_s > 0, f"PHNNConfig.awavg_window_s must be > 0, got {self.awavg_window_s}")
-        _check(self.path_min_turn_radius_m is None or self.path_min_turn_radius_m > 0,
-               f"PHNNConfig.path_min_turn_radius_m must be > 0 or None, got {self.path_min_turn_radius_m}")
+        for name in ("enabled", "learned_hamiltonian", "path_gradient"):
+            check_bool("PHNNConfig", name, getattr(self, name))
+        for name in ("mass_kg", "step_dt_s", "awavg_window_s"):
+            check_number("PHNNConfig", name, getattr(self, name), 0, low_open=True)
+        for name in ("num_steps", "hidden_dim"):
+            check_number("PHNNConfig", name, getattr(self, name), 1, integer=True)
+        for name in ("accel_loss_weight", "recon_loss_weight"):
+            check_number("PHNNConfig", name, getattr(self, name), 0)
+        check_number("PHNNConfig", "path_min_turn_radius_m", self.path_min_turn_radius_m, 0, low_open=True,
+                     optional=True)
         _check(self.remainder in ("translate", "shift", "keep"),
                f"PHNNConfig.remainder must be translate|shift|keep, got {self.remainder!r}")
 
@@ -337,18 +381,21 @@ class ModelConfig:
     phnn: PHNNConfig = field(default_factory=PHNNConfig)
 
     def __post_init__(self) -> None:
-        _check(self.d_model >= 8, f"ModelConfig.d_model must be >= 8, got {self.d_model}")
-        _check(self.num_heads >= 1 and self.d_model % self.num_heads == 0,
+        check_number("ModelConfig", "d_model", self.d_model, 8, integer=True)
+        check_number("ModelConfig", "num_heads", self.num_heads, 1, integer=True)
+        _check(self.d_model % self.num_heads == 0,
                f"ModelConfig.d_model={self.d_model} must be divisible by num_heads={self.num_heads}")
         for name in ("encoder_depth", "mixer_depth", "decoder_depth"):
-            _check(getattr(self, name) >= 1, f"ModelConfig.{name} must be >= 1, got {getattr(self, name)}")
+            check_number("ModelConfig", name, getattr(self, name), 1, integer=True)
+        check_number("ModelConfig", "mlp_ratio", self.mlp_ratio, 0, low_open=True)
+        check_number("ModelConfig", "dropout", self.dropout, 0, 1, high_open=True)
+        check_bool("ModelConfig", "residual_scale_depth", self.residual_scale_depth)
         _check(len(self.block_order) >= 1, "ModelConfig.block_order must not be empty")
         bad = [k for k in self.block_order if k not in SUBPATH_KINDS]
         _check(not bad, f"ModelConfig.block_order has unknown sub-path(s) {bad}; known: {SUBPATH_KINDS}")
         _check("cross_attn" in self.block_order, "ModelConfig.block_order must contain 'cross_attn' "
                                                  "(the decoder's only view of the scene)")
-        _check(0.0 <= self.ego_state_dropout <= 1.0,
-               f"ModelConfig.ego_state_dropout must be in [0, 1], got {self.ego_state_dropout}")
+        check_number("ModelConfig", "ego_state_dropout", self.ego_state_dropout, 0, 1)
 
     @property
     def uses_mamba(self) -> bool:

@@ -44,3 +44,14 @@ def test_bench_rejects_bad_arguments(capsys: pytest.CaptureFixture) -> None:
     assert "steps" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         bench.main(["model", "--preset", "nope"])
+
+
+def test_bench_model_agents_option_makes_a_crowd(capsys: pytest.CaptureFixture) -> None:
+    assert bench.main(["model", "--preset", "small", "--steps", "1", "--repeats", "1", "--warmup", "0",
+                       "--collision", "--agents", "300"]) == 0
+    rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rec["agents"] == 300 and rec["collision"] is True
+    assert bench.main(["model", "--preset", "small", "--steps", "1", "--repeats", "1", "--warmup", "0"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["agents"] < 32  # the preset's scene
+    assert bench.main(["model", "--preset", "small", "--agents", "0"]) == 2
+    assert "--agents" in capsys.readouterr().err

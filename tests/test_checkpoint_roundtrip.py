@@ -117,3 +117,21 @@ def test_weights_that_do_not_fit_the_config_name_the_keys(tmp_path: Path) -> Non
     save_checkpoint(path, dataclasses.replace(ckpt, model_cfg=wider))
     with pytest.raises(CheckpointError, match="shape mismatch"):
         build_model(load_checkpoint(path))
+
+
+@pytest.mark.parametrize("damaged", ["state_dict", "ema_state_dict"])
+def test_a_key_missing_from_either_set_of_weights_fails_to_load(tmp_path: Path, damaged: str) -> None:
+    """The EMA weights are what the planner loads; a raw state_dict that misses a key is still a damaged file."""
+    _, ckpt = _checkpoint()
+    weights = dict(getattr(ckpt, damaged))
+    dropped = sorted(weights)[3]
+    del weights[dropped]
+    path = tmp_path / "m.pt"
+    save_checkpoint(path, dataclasses.replace(ckpt, **{damaged: weights}))
+    with pytest.raises(CheckpointError, match="raw and EMA weights do not match") as err:
+        load_checkpoint(path)
+    assert dropped in str(err.value) and str(path) in str(err.value)
+    # an in-memory Checkpoint (not read from a file) is refused by build_model, whichever weights it would load
+    for use_ema in (True, False):
+        with pytest.raises(CheckpointError, match=f"weights \\({damaged}\\) do not match.*missing keys"):
+            build_model(dataclasses.replace(ckpt, **{damaged: weights}), use_ema=use_ema)

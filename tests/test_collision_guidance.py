@@ -326,3 +326,120 @@ def test_variant_changes_only_the_named_fields() -> None:
     assert (v.cfg.headway_s, v.cfg.skip_behind, v.cfg.margin_m) == (1.5, "rear", 1.0) and g.cfg.headway_s == 0.0
     with pytest.raises(ValueError, match="skip_behind"):
         g.variant(skip_behind="side")
+
+
+# --- crowds: only the obstacles the plan runs into are paired with every path pose ------------------------------
+CROWD = FeatureConfig(future_steps=80, num_neighbors=300, num_predicted_neighbors=10, num_static_objects=5)
+
+
+def crowd_scene(seed: int):
+    """300 valid agents scattered around the ego (random_batch: N(0, 20 m) positions, random headings, speeds),
+    moving predicted neighbours, a curving ego plan at 4-12 m/s."""
+    from nuplan_pidimt.schema import random_batch
+
+    g = torch.Generator().manual_seed(seed)
+    batch = random_batch(CROWD, 1, generator=g, with_targets=False, fill=1.0)
+    past = batch["agents_past"]
+    past[0, 0, -1, AgentChannel.X:AgentChannel.SIN + 1] = torch.tensor([0.0, 0.0, 1.0, 0.0])
+    past[0, 0, -1, AgentChannel.WIDTH], past[0, 0, -1, AgentChannel.LENGTH] = EGO_W, EGO_L
+    past[0, 0, -1, AgentChannel.VX] = 4.0 + 8.0 * float(torch.rand(1, generator=g))
+    n = CROWD.num_predicted_neighbors
+    cur = past[0, 1:1 + n, -1]
+    nb = torch.zeros(1, n, T + 1, 4)
+    nb[0, :, :, 0] = cur[:, 0, None] + cur[:, AgentChannel.VX, None] * TIMES
+    nb[0, :, :, 1] = cur[:, 1, None] + cur[:, AgentChannel.VY, None] * TIMES + 0.1 * TIMES ** 2
+    nb[0, :, :, 2], nb[0, :, :, 3] = cur[:, AgentChannel.COS, None], cur[:, AgentChannel.SIN, None]
+    valid = torch.ones(1, n, dtype=torch.bool)
+    speed, yaw_rate = float(past[0, 0, -1, AgentChannel.VX]), 0.1 * float(torch.randn(1, generator=g))
+    heading = yaw_rate * TIMES
+    plan = torch.zeros(1, T + 1, 4)
+    step = speed * FEAT.future_dt_s
+    plan[0, 1:, 0] = torch.cumsum(step * torch.cos(heading[:-1]), 0)
+    plan[0, 1:, 1] = torch.cumsum(step * torch.sin(heading[:-1]), 0)
+    plan[0, :, 2], plan[0, :, 3] = torch.cos(heading), torch.sin(heading)
+    return plan, batch, nb, valid
+
+
+def reference_obstacles(g: CollisionGuidance, batch, neighbours, neighbours_valid):
+    """CollisionGuidance.obstacles before the crowd work: box_circles on every time of every box, then transposed."""
+    from nuplan_pidimt.physics.phnn import unit_vector
+
+    cfg, f, tc = g.cfg, g.features, g.num_frames
+    past, past_mask = batch["agents_past"], batch["agents_past_mask"]
+    centres, heads, widths, lengths, valids, nows = [], [], [], [], [], []
+    n_pred = neighbours.shape[1]
+    fut = neighbours[:, :, 1:tc + 1]
+    centres.append(fut[..., 0:2])
+    heads.append(unit_vector(fut[..., 2:4]))
+    nows.append(neighbours[:, :, 0, 0:2])
+    cur = past[:, 1:1 + n_pred, -1]
+    widths.append(cur[..., AgentChannel.WIDTH])
+    lengths.append(cur[..., AgentChannel.LENGTH])
+    valids.append(neighbours_valid[:, :, None].expand(-1, -1, tc))
+    first_cv = 1 if cfg.constant_velocity_decoded else 1 + n_pred
+    cur = past[:, first_cv:, -1]
+    t = torch.arange(1, tc + 1, dtype=past.dtype) * f.future_dt_s
+    centres.append(cur[..., None, 0:2] + t[None, None, :, None] * cur[..., None, AgentChannel.VX:AgentChannel.VY + 1])
+    nows.append(cur[..., 0:2])
+    heads.append(unit_vector(cur[..., None, AgentChannel.COS:AgentChannel.SIN + 1]).expand(-1, -1, tc, -1))
+    widths.append(cur[..., AgentChannel.WIDTH])
+    lengths.append(cur[..., AgentChannel.LENGTH])
+    valids.append(past_mask[:, first_cv:, -1, None].expand(-1, -1, tc))
+    st, st_mask = batch["static_objects"], batch["static_objects_mask"]
+    centres.append(st[..., None, 0:2].expand(-1, -1, tc, -1))
+    nows.append(st[..., 0:2])
+    heads.append(unit_vector(st[..., None, StaticChannel.COS:StaticChannel.SIN + 1]).expand(-1, -1, tc, -1))
+    widths.append(st[..., StaticChannel.WIDTH])
+    lengths.append(st[..., StaticChannel.LENGTH])
+    valids.append(st_mask[:, :, None].expand(-1, -1, tc))
+    centre, head = torch.cat(centres, dim=1), torch.cat(heads, dim=1)
+    width, length, valid = torch.cat(widths, dim=1), torch.cat(lengths, dim=1), torch.cat(valids, dim=1)
+    circles, radius = box_circles(centre, head, width[:, :, None].expand_as(centre[..., 0]),
+                                  length[:, :, None].expand_as(centre[..., 0]), cfg.circles_per_box)
+    valid = valid & torch.isfinite(circles).all(-1).all(-1) & (width > 0)[:, :, None] & (length > 0)[:, :, None]
+    return circles.transpose(1, 2), radius[:, :, 0], valid.transpose(1, 2), torch.cat(nows, dim=1)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_crowd_plans_are_those_of_pairing_every_obstacle(seed: int, monkeypatch) -> None:
+    """A crowd of 300 agents: the pre-filtered constraint gives the plans of the unfiltered one (every obstacle
+    paired with every path pose, obstacles built box by box and time by time)."""
+    import nuplan_pidimt.physics.collision as collision
+
+    plan, batch, nb, valid = crowd_scene(seed)
+    g = CollisionGuidance(CollisionGuidanceConfig(enabled=True), CROWD)
+    fast, fast_delay = g.apply(plan, batch, nb, valid)
+    fast_again, _ = g.apply(plan, batch, nb, valid)  # the scene's obstacles come from the cache now
+    assert torch.equal(fast, fast_again)
+    with monkeypatch.context() as m:
+        m.setattr(g, "obstacles", lambda *a: reference_obstacles(g, *a))
+        m.setattr(collision, "_near_path", lambda ego_c, ego_r, obs_c, *a, **k: torch.ones(
+            obs_c.shape[2], dtype=torch.bool))
+        m.setattr(collision, "_runs_into", lambda ego_c, ego_r, ego_h, arc, obs_c, *a: torch.ones(
+            obs_c.shape[0], obs_c.shape[2], dtype=torch.bool))
+        full, full_delay = g.apply(plan, batch, nb, valid)
+    torch.testing.assert_close(fast, full, rtol=0.0, atol=1e-5)
+    torch.testing.assert_close(fast_delay, full_delay, rtol=0.0, atol=1e-5)
+    assert float(fast_delay.max()) > 0.1  # the crowd does get in the way
+
+
+def test_crowd_pairs_only_the_obstacles_the_plan_runs_into(monkeypatch) -> None:
+    """The pose x time pairing (path_bounds) sees the few obstacles the plan runs into, not the crowd: its cost
+    no longer grows with the number of agents in range."""
+    import nuplan_pidimt.physics.collision as collision
+
+    seen, run_into = [], []
+    real = collision.path_bounds
+
+    def recording(*args):  # type: ignore[no-untyped-def]
+        bound, conflict = real(*args)
+        seen.append(args[4].shape[2])
+        run_into.append(int(conflict.any(0).sum()))
+        return bound, conflict
+
+    monkeypatch.setattr(collision, "path_bounds", recording)
+    for seed in range(6):
+        plan, batch, nb, valid = crowd_scene(seed)
+        CollisionGuidance(CollisionGuidanceConfig(enabled=True), CROWD).apply(plan, batch, nb, valid)
+    assert seen and seen == run_into, (seen, run_into)  # every obstacle paired is one the plan runs into
+    assert max(seen) < 30  # of 315 obstacles (300 agents + 10 predicted copies + 5 static)

@@ -70,3 +70,66 @@ def test_random_batch_matches_schema_and_validation_catches_errors() -> None:
     # padding is zero and masked
     invalid = ~batch["agents_past_mask"]
     assert torch.all(batch["agents_past"][invalid] == 0)
+
+
+# --- real numbers: NaN / inf / non-integers / non-bools are refused, naming the field ---------------------------
+NAN, INF = float("nan"), float("inf")
+
+
+@pytest.mark.parametrize("cls, kwargs, field", [
+    ("SamplerConfig", {"temperature": NAN}, "SamplerConfig.temperature"),
+    ("SamplerConfig", {"temperature": INF}, "SamplerConfig.temperature"),
+    ("SamplerConfig", {"steps": 1.5}, "SamplerConfig.steps"),
+    ("SamplerConfig", {"order": 2.5}, "SamplerConfig.order"),
+    ("CollisionGuidanceConfig", {"margin_m": INF}, "CollisionGuidanceConfig.margin_m"),
+    ("CollisionGuidanceConfig", {"margin_m": NAN}, "CollisionGuidanceConfig.margin_m"),
+    ("CollisionGuidanceConfig", {"horizon_s": NAN}, "CollisionGuidanceConfig.horizon_s"),
+    ("CollisionGuidanceConfig", {"max_accel_mps2": NAN}, "CollisionGuidanceConfig.max_accel_mps2"),
+    ("CollisionGuidanceConfig", {"iterations": 2.0}, "CollisionGuidanceConfig.iterations"),
+    ("CollisionGuidanceConfig", {"in_solver": "yes"}, "CollisionGuidanceConfig.in_solver"),
+    ("CollisionGuidanceConfig", {"delay_exponent": INF}, "CollisionGuidanceConfig.delay_exponent"),
+    ("SpeedSmoothingConfig", {"jerk_weight": NAN}, "SpeedSmoothingConfig.jerk_weight"),
+    ("SpeedSmoothingConfig", {"onset_max_jerk_mps3": -INF}, "SpeedSmoothingConfig.onset_max_jerk_mps3"),
+    ("SpeedSmoothingConfig", {"bound_iterations": 1.5}, "SpeedSmoothingConfig.bound_iterations"),
+    ("SpeedSmoothingConfig", {"never_slower": 1}, "SpeedSmoothingConfig.never_slower"),
+    ("PHNNConfig", {"step_dt_s": NAN}, "PHNNConfig.step_dt_s"),
+    ("PHNNConfig", {"enabled": "yes"}, "PHNNConfig.enabled"),
+    ("PHNNConfig", {"num_steps": 2.5}, "PHNNConfig.num_steps"),
+    ("MoEConfig", {"gate_noise_std": NAN}, "MoEConfig.gate_noise_std"),
+    ("MoEConfig", {"top_k": 1.5}, "MoEConfig.top_k"),
+    ("DiffusionConfig", {"t_min": NAN}, "DiffusionConfig.t_min"),
+    ("DiffusionConfig", {"beta_max": INF}, "DiffusionConfig.beta_max"),
+    ("DiffusionConfig", {"ego_loss_weight": NAN}, "DiffusionConfig.ego_loss_weight"),
+    ("MambaConfig", {"d_state": 16.0}, "MambaConfig.d_state"),
+    ("ModelConfig", {"ego_state_dropout": NAN}, "ModelConfig.ego_state_dropout"),
+    ("ModelConfig", {"mlp_ratio": INF}, "ModelConfig.mlp_ratio"),
+    ("ModelConfig", {"residual_scale_depth": "no"}, "ModelConfig.residual_scale_depth"),
+])
+def test_values_that_are_not_real_numbers_are_refused_naming_the_field(cls, kwargs, field) -> None:
+    import nuplan_pidimt.config as config
+
+    with pytest.raises(ValueError, match=field.replace(".", r"\.")) as err:
+        getattr(config, cls)(**kwargs)
+    assert repr(next(iter(kwargs.values()))) in str(err.value)  # the bad value is shown
+
+
+def test_check_number_helper() -> None:
+    import numpy as np
+
+    from nuplan_pidimt.config import check_bool, check_number
+
+    check_number("X", "a", 0.5, 0, 1)
+    check_number("X", "a", np.float32(0.5), 0, 1)
+    check_number("X", "n", np.int64(3), 1, integer=True)
+    check_number("X", "a", None, 0, optional=True)
+    for bad in (NAN, INF, -INF, "1", True, None):
+        with pytest.raises(ValueError, match=r"X\.a must be a finite number >= 0"):
+            check_number("X", "a", bad, 0)
+    with pytest.raises(ValueError, match=r"X\.a must be a finite number > 0 and < 1, got 1"):
+        check_number("X", "a", 1, 0, 1, low_open=True, high_open=True)
+    with pytest.raises(ValueError, match=r"X\.n must be an integer >= 1, got 2\.0"):
+        check_number("X", "n", 2.0, 1, integer=True)
+    check_bool("X", "b", False)
+    check_bool("X", "b", None, optional=True)
+    with pytest.raises(ValueError, match=r"X\.b must be true or false, got 'yes'"):
+        check_bool("X", "b", "yes")

@@ -86,3 +86,104 @@ def test_runner_report_summary(tmp_path):
     text = cli.summarize_runner_report(p)
     assert "3 simulations, 1 failed" in text
     assert "70.0 ms" in text and "100.0 ms" in text and "fallback steps               3" in text
+
+
+# --- failures: counted and named, non-zero exit; planner problems before the first simulation ---------------------
+def _runner_report(path, succeeded, errors):
+    pd = pytest.importorskip("pandas")
+    pytest.importorskip("pyarrow")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    pd.DataFrame({"succeeded": succeeded, "error_message": errors,
+                  "scenario_name": [f"tok{i}" for i in range(len(succeeded))],
+                  "planner_name": ["PiDiMTPlanner"] * len(succeeded)}).to_parquet(path)
+    return path
+
+
+def test_runner_failures_give_the_count_and_the_first_reason(tmp_path):
+    trace = "Traceback (most recent call last):\n  File \"x.py\", line 1\nRuntimeError: CUDA is not available\n"
+    p = _runner_report(tmp_path / "runner_report.parquet", [True, False, False], [None, trace, "ValueError: b"])
+    assert cli.runner_failures(p) == (2, 3, "tok1: RuntimeError: CUDA is not available")
+    ok = _runner_report(tmp_path / "ok" / "runner_report.parquet", [True, True], [None, None])
+    assert cli.runner_failures(ok) == (0, 2, None)
+
+
+@pytest.mark.devkit
+@pytest.mark.parametrize("succeeded, score, extra, code, says", [
+    ([True, False, False], True, [], 1, "2 of 3 simulations failed; first: tok1: RuntimeError: boom"),
+    ([True, True], False, [], 1, "no score was produced"),
+    ([True, True], False, ["run_metric=false"], 0, None),
+    ([True, True], True, [], 0, None),
+])
+def test_run_simulation_exit_code_follows_the_runner_report(tmp_path, monkeypatch, capsys, succeeded, score, extra,
+                                                            code, says):
+    pytest.importorskip("nuplan.planning.script")
+    pd = pytest.importorskip("pandas")
+    monkeypatch.setenv("NUPLAN_DATA_ROOT", str(tmp_path / "data"))
+    monkeypatch.setattr(cli, "preflight_simulation", lambda overrides: None)
+    out = tmp_path / "exp"
+
+    def fake_run(name, overrides):  # the devkit's outputs of a run whose simulations succeeded as given
+        errors = [None if ok else "Traceback (most recent call last):\nRuntimeError: boom" for ok in succeeded]
+        _runner_report(out / "runner_report.parquet", succeeded, errors)
+        if score:
+            (out / "aggregator_metric").mkdir(parents=True)
+            pd.DataFrame({"scenario": ["final_score"], "planner_name": ["PiDiMTPlanner"], "num_scenarios": [2.0],
+                          "score": [0.5]}).to_parquet(out / "aggregator_metric" / "agg.parquet")
+        return 0
+
+    monkeypatch.setattr(cli, "run_script", fake_run)
+    assert cli.main(["run_simulation", f"output_dir={out}"] + extra) == code
+    err = capsys.readouterr().err
+    if says:
+        assert says in err
+    else:
+        assert "failed" not in err
+
+
+@pytest.mark.devkit
+def test_planner_problems_stop_run_simulation_before_any_simulation(tmp_path, monkeypatch, capsys):
+    pytest.importorskip("nuplan.planning.script")
+    import torch
+
+    from nuplan_pidimt.checkpoint import Checkpoint, save_checkpoint
+    from nuplan_pidimt.model.pidimt import PiDiMT
+    from nuplan_pidimt.training.testing import tiny_model_config
+
+    model = PiDiMT(tiny_model_config())
+    good = tmp_path / "good.pt"
+    save_checkpoint(good, Checkpoint(model_cfg=model.cfg, state_dict=model.state_dict()))
+    (tmp_path / "cut.pt").write_bytes(good.read_bytes()[:1000])
+    base = ["+simulation=closed_loop_nonreactive_agents", "planner=pidimt"]
+    assert cli.preflight_simulation(base + [f"planner.pidimt.checkpoint_path={good}",
+                                            "planner.pidimt.device=cpu"]) is None
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    for override, problem in ((f"planner.pidimt.checkpoint_path={tmp_path / 'none.pt'}", "file not found"),
+                              (f"planner.pidimt.checkpoint_path={tmp_path / 'cut.pt'}", "corrupt"),
+                              ("planner.pidimt.device=cuda", "CUDA is not available"),
+                              ("planner.pidimt.temperature=nan", "temperature must be a finite number")):
+        extra = [override] if "checkpoint_path" in override else [override, f"planner.pidimt.checkpoint_path={good}"]
+        found = cli.preflight_simulation(base + extra)
+        assert found is not None and problem in found and found.startswith("planner.pidimt"), (override, found)
+
+    def no_run(name, overrides):
+        raise AssertionError("a simulation was started")
+
+    monkeypatch.setenv("NUPLAN_DATA_ROOT", str(tmp_path / "data"))
+    monkeypatch.setattr(cli, "run_script", no_run)
+    assert cli.main(["run_simulation"] + base + ["planner.pidimt.device=cuda"]) == 2
+    assert "CUDA is not available" in capsys.readouterr().err
+
+
+@pytest.mark.devkit
+def test_runner_reports_the_devkit_saves_are_recorded(tmp_path):
+    utils = pytest.importorskip("nuplan.planning.script.utils")
+    from nuplan.planning.simulation.runner.runner_report import RunnerReport
+
+    report = RunnerReport(succeeded=False, error_message="Traceback\nValueError: bad", start_time=0.0, end_time=1.0,
+                          planner_report=None, scenario_name="tok", planner_name="PiDiMTPlanner", log_name="log")
+    original = utils.save_runner_reports
+    with cli.recording_runner_reports() as saved:
+        utils.save_runner_reports([report], tmp_path, "runner_report.parquet")  # as run_runners calls it
+    assert utils.save_runner_reports is original
+    assert saved == [tmp_path / "runner_report.parquet"]
+    assert cli.runner_failures(saved[0]) == (1, 1, "tok: ValueError: bad")

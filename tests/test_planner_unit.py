@@ -197,3 +197,96 @@ def test_shipped_planner_yamls_name_existing_checkpoints() -> None:
         for name, planner_cfg in yaml.safe_load(yml.read_text()).items():
             if "checkpoint_path" in planner_cfg and planner_cfg.get("mode", "model") == "model":
                 assert resolve_checkpoint_path(planner_cfg["checkpoint_path"]).is_file(), (yml.name, name)
+
+
+# --- hardening: values that are not real numbers, set-up problems up front, an unusable ego state -----------------
+@pytest.mark.parametrize("kwargs, field", [
+    ({"temperature": float("nan")}, "temperature"),
+    ({"temperature": float("inf")}, "temperature"),
+    ({"solver_steps": 1.5}, "solver_steps"),
+    ({"solver_steps": True}, "solver_steps"),
+    ({"route_search_depth": -5}, "route_search_depth"),
+    ({"route_search_depth": 0}, "route_search_depth"),
+    ({"use_phnn": "yes"}, "use_phnn"),
+    ({"fallback_decel_mps2": float("nan")}, "fallback_decel_mps2"),
+    ({"smoothing_window": 2.5}, "smoothing_window"),
+    ({"num_threads": float("nan")}, "num_threads"),
+    ({"seed": 0.5}, "seed"),
+    ({"device": "gpu"}, "device"),
+    ({"device": "cuda:x"}, "device"),
+    ({"collision_guidance": {"margin_m": float("inf")}}, "collision_guidance.*margin_m"),
+    ({"collision_guidance": {"in_solver": "yes"}}, "collision_guidance.*in_solver"),
+    ({"speed_smoothing": {"jerk_weight": float("nan")}}, "speed_smoothing.*jerk_weight"),
+    ({"collision_guidance": "on"}, "collision_guidance"),
+])
+def test_settings_that_are_not_real_numbers_or_bools_are_refused(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        PiDiMTPlanner(**kwargs)
+
+
+def test_setup_check_reports_checkpoint_and_device_problems(tmp_path, monkeypatch):
+    """What initialize() would fail on is found by check_planner_setup without a simulation."""
+    from nuplan_pidimt.nuplan.planner import check_planner_setup
+
+    good = random_checkpoint(tmp_path / "m.pt")
+    assert check_planner_setup(checkpoint_path=good, device="cpu").checkpoint_path == good
+    with pytest.raises(CheckpointError, match="file not found"):
+        check_planner_setup(checkpoint_path=str(tmp_path / "missing.pt"), device="cpu")
+    data = Path(good).read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(CheckpointError, match="corrupt"):
+        check_planner_setup(checkpoint_path=str(tmp_path / "cut.pt"), device="cpu")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    with pytest.raises(RuntimeError, match="CUDA is not available"):
+        check_planner_setup(checkpoint_path=good, device="cuda")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.raises(RuntimeError, match="cuda:7.*1 CUDA device"):
+        check_planner_setup(checkpoint_path=good, device="cuda:7")
+    assert check_planner_setup(mode="refine_only", refine={"enabled": True}).mode == "refine_only"  # no model
+
+
+def _with_current_ego(inp, x: float, y: float, heading: float):
+    """``inp`` with one more history frame whose ego rear axle is at (x, y, heading), 0.1 s later."""
+    from nuplan.common.actor_state.ego_state import EgoState
+    from nuplan.common.actor_state.state_representation import TimePoint
+
+    last = inp.history.current_state[0]
+    state = EgoState.build_from_rear_axle(
+        rear_axle_pose=StateSE2(x, y, heading), rear_axle_velocity_2d=StateVector2D(float("nan"), 0.0),
+        rear_axle_acceleration_2d=StateVector2D(0.0, 0.0), tire_steering_angle=0.0,
+        time_point=TimePoint(last.time_point.time_us + 100_000),
+        vehicle_parameters=last.car_footprint.vehicle_parameters)
+    inp.history.append(state, inp.history.current_state[1])
+    return PlannerInput(iteration=SimulationIteration(state.time_point, 1), history=inp.history, traffic_light_data=[])
+
+
+@pytest.mark.parametrize("pose", [(float("nan"), 50.0, 0.5), (100.0, 50.0, float("nan")), (float("inf"), 1.0, 0.0)])
+def test_non_finite_ego_pose_stands_still_at_the_last_finite_pose(tmp_path, pose):
+    init, inp, _ = planner_input(speed_mps=5.0)
+    planner = PiDiMTPlanner(checkpoint_path=random_checkpoint(tmp_path / "m.pt"), device="cpu")
+    planner.initialize(init)
+    before = inp.history.current_state[0].rear_axle
+    bad = _with_current_ego(inp, *pose)
+    states = planner.compute_trajectory(bad).get_sampled_trajectory()  # must not raise
+    assert planner.fallback_reasons == {"non-finite ego state": 1}
+    assert planner.generate_planner_report().fallback_flags == [1.0]
+    assert len(states) == 81 and states[0].time_point == bad.history.current_state[0].time_point
+    for s in states:
+        assert (s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading) == pytest.approx((before.x, before.y,
+                                                                                      before.heading))
+        assert s.dynamic_car_state.rear_axle_velocity_2d.x == 0.0
+
+
+def test_non_finite_ego_pose_with_no_finite_history_raises_a_clear_error(tmp_path):
+    from nuplan_pidimt.nuplan.planner import PlannerFallback
+
+    init, inp, _ = planner_input()
+    planner = PiDiMTPlanner(checkpoint_path=random_checkpoint(tmp_path / "m.pt"), device="cpu")
+    planner.initialize(init)
+    bad = inp
+    for _ in range(inp.history.size):
+        bad = _with_current_ego(bad, float("nan"), float("nan"), float("nan"))
+    with pytest.raises(PlannerFallback, match="non-finite ego state.*no earlier finite ego pose"):
+        planner.compute_trajectory(bad)
+    assert planner.fallback_reasons == {"non-finite ego state": 1}

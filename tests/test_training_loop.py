@@ -224,3 +224,77 @@ def test_evaluate_reports_guided_raw_and_reference_errors(caches: Path, tmp_path
             assert res[key] == pytest.approx(float(gt[:, k].norm(dim=-1).mean()), rel=1e-5)
         else:
             assert key not in res
+
+
+# --- runs do not mix; SIGTERM saves; a killed save leaves nothing behind ---------------------------------------
+def test_fresh_run_into_a_folder_with_checkpoints_is_refused(caches: Path, tmp_path: Path) -> None:
+    Trainer(_cfg(caches, tmp_path, max_steps=2, ckpt_every=1)).fit()
+    before = {p.name: p.stat().st_mtime_ns for p in (tmp_path / "checkpoints").iterdir()}
+    with pytest.raises(ValueError, match="already holds checkpoints.*resume=true.*new output_dir"):
+        Trainer(_cfg(caches, tmp_path, max_steps=3))
+    assert {p.name: p.stat().st_mtime_ns for p in (tmp_path / "checkpoints").iterdir()} == before  # untouched
+    assert Trainer(_cfg(caches, tmp_path, max_steps=3, resume=True)).step == 2  # resuming it is fine
+
+
+def test_pruning_keeps_this_runs_newest_steps_not_an_older_runs(caches: Path, tmp_path: Path) -> None:
+    """Run A goes to step 6; run B resumes A's step 2 into the same folder (keep 2). B's own steps 4 and 5 must be
+    kept: sorting by name kept A's step 6 and deleted B's files as it wrote them."""
+    Trainer(_cfg(caches, tmp_path, max_steps=6, ckpt_every=1, keep_checkpoints=10)).fit()
+    early = tmp_path / "a_step2.pt"
+    early.write_bytes((tmp_path / "checkpoints" / "step_0000002.pt").read_bytes())
+    Trainer(_cfg(caches, tmp_path, max_steps=5, ckpt_every=1, keep_checkpoints=2, resume_from=str(early))).fit()
+    steps = sorted(p.name for p in (tmp_path / "checkpoints").glob("step_*.pt"))
+    assert steps == ["step_0000004.pt", "step_0000005.pt", "step_0000006.pt"]  # A's step 6 is left alone
+    for name in ("step_0000004.pt", "step_0000005.pt", "last.pt"):
+        ckpt = load_checkpoint(tmp_path / "checkpoints" / name)
+        assert ckpt.provenance["resumed_from"] == str(early), name  # B's
+    assert load_checkpoint(tmp_path / "checkpoints" / "step_0000006.pt").provenance["resumed_from"] is None
+
+
+def test_stale_temporaries_of_a_killed_save_are_removed_at_the_next_start(caches: Path, tmp_path: Path) -> None:
+    Trainer(_cfg(caches, tmp_path, max_steps=1)).fit()
+    ckpt_dir = tmp_path / "checkpoints"
+    (ckpt_dir / ".step_0000002.pt.k1ll3d.tmp").write_bytes(b"")  # what a SIGKILL during atomic_write leaves
+    (ckpt_dir / ".last.pt.link").write_bytes(b"")
+    Trainer(_cfg(caches, tmp_path, max_steps=2, resume=True)).fit()
+    assert sorted(p.name for p in ckpt_dir.iterdir() if p.name.startswith(".")) == []
+
+
+def test_sigterm_saves_a_checkpoint_and_exits_with_the_signals_code(caches: Path, tmp_path: Path,
+                                                                    monkeypatch: pytest.MonkeyPatch) -> None:
+    """SIGTERM during step 3 (of 50, checkpoints every 100): the step finishes, a checkpoint of step 3 is written,
+    `pidimt train` exits with 128 + 15, and resume=true continues from step 3."""
+    import os
+    import signal
+
+    import nuplan_pidimt.diffusion.loss as loss_mod
+    from nuplan_pidimt.cli import main as pidimt
+
+    calls = {"n": 0}
+    real = loss_mod.diffusion_loss
+
+    def loss_then_term(*args, **kwargs):  # type: ignore[no-untyped-def]
+        calls["n"] += 1
+        if calls["n"] == 3:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(loss_mod, "diffusion_loss", loss_then_term)
+
+    def ignore(signum, frame):  # type: ignore[no-untyped-def] # the test process survives a SIGTERM nobody handles
+        pass
+
+    outer = signal.signal(signal.SIGTERM, ignore)
+    overrides = json.dumps(tiny_model_overrides()).replace('"', "")
+    argv = ["train", f"output_dir={tmp_path}", f"data.train_cache={caches / 'train'}", "data.batch_size=16",
+            "progress_bar=false", "tensorboard=false", f"model_overrides={overrides}", "ckpt_every=100"]
+    try:
+        assert pidimt(argv + ["max_steps=50"]) == 128 + signal.SIGTERM
+        assert signal.getsignal(signal.SIGTERM) is ignore  # fit() puts the previous handler back
+    finally:
+        signal.signal(signal.SIGTERM, outer)
+    _, state = load_checkpoint_with_state(tmp_path / "checkpoints" / "last.pt")
+    assert state["step"] == 3 and (tmp_path / "checkpoints" / "step_0000003.pt").is_file()
+    calls["n"] = -100
+    assert pidimt(argv + ["max_steps=5", "resume=true"]) == 0
+    assert load_checkpoint_with_state(tmp_path / "checkpoints" / "last.pt")[1]["step"] == 5

@@ -47,8 +47,10 @@ def plan_dynamics(current_pose: Tuple[float, float, float], plan_local: np.ndarr
     :param smoothing_window: centred moving-average window over the velocities and accelerations (1 = off).
     :returns: arrays with T + 1 rows (row 0 = the current pose); velocities and accelerations are the central
         differences of the poses (one-sided at the ends), rotated into each pose's body frame, then smoothed.
-    :raises ValueError: on a non-finite or badly shaped plan.
+    :raises ValueError: on a non-finite or badly shaped plan, or a non-finite current pose.
     """
+    if not np.all(np.isfinite(np.asarray(current_pose, dtype=np.float64))):
+        raise ValueError(f"current pose has non-finite values: {tuple(current_pose)}")
     plan = np.asarray(plan_local, dtype=np.float64)
     if plan.ndim != 2 or plan.shape[1] != 3 or plan.shape[0] < 1:
         raise ValueError(f"plan must have shape [T, 3], got {plan.shape}")
@@ -113,10 +115,15 @@ def fallback_plan(current_pose: Tuple[float, float, float], speed_mps: float, st
     With a lane centreline (global [n, 2], driving direction), the ego follows it from the point nearest to the
     ego (the centreline is then the path, a straight extension beyond its end); without one it keeps its
     current heading. The distance travelled is ``s(t) = v t - decel t^2 / 2`` until ``t = v / decel``.
+
+    :raises ValueError: on a non-finite current pose (nothing to stop from) or bad ``steps`` / ``dt_s`` /
+        ``decel_mps2``; a non-finite speed counts as standstill.
     """
-    if steps < 1 or dt_s <= 0 or decel_mps2 <= 0:
-        raise ValueError(f"fallback_plan needs steps >= 1, dt_s > 0, decel_mps2 > 0; got {steps}, {dt_s}, "
+    if not (steps >= 1 and dt_s > 0 and decel_mps2 > 0 and np.isfinite(dt_s) and np.isfinite(decel_mps2)):
+        raise ValueError(f"fallback_plan needs steps >= 1, finite dt_s > 0 and decel_mps2 > 0; got {steps}, {dt_s}, "
                          f"{decel_mps2}")
+    if not np.all(np.isfinite(np.asarray(current_pose, dtype=np.float64))):
+        raise ValueError(f"fallback_plan needs a finite current pose, got {tuple(current_pose)}")
     v0 = max(0.0, float(speed_mps)) if np.isfinite(speed_mps) else 0.0
     t = dt_s * np.arange(1, steps + 1)
     t_stop = v0 / decel_mps2

@@ -11,17 +11,26 @@ its val split, the
 shipped checkpoint, ``planner=pidimt``, ``worker=sequential`` and NR mode unless overridden. The run ends by
 printing the closed-loop score (the aggregator's ``final_score`` row: CLS and per-metric means).
 
-Exit codes: the script's own (0 on success), 2 for usage errors or a missing devkit.
+**Failures.** Before the script runs, every ``PiDiMTPlanner`` of the composed config is checked
+(:func:`preflight_simulation`: its settings, the device, the checkpoint read and built), so a missing, truncated
+or foreign checkpoint and ``device=cuda`` without a GPU stop the command before the first simulation. After it,
+the devkit's runner report (``runner_report.parquet``, a ``succeeded`` / ``error_message`` row per simulation) is
+read: a failed simulation, or no score at all, is an error naming the count and the first reason.
+
+Exit codes: the script's own when it fails; for ``run_simulation`` 1 when a simulation failed or no score was
+produced (``run_metric=false`` asks for none), 2 for usage errors, a planner that cannot start, or a missing devkit.
 """
 from __future__ import annotations
 
+import contextlib
 import glob
 import importlib
+import importlib.util
 import os
 import sys
 import time
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
 SCRIPTS: Dict[str, str] = {
     "run_simulation": "nuplan.planning.script.run_simulation",
@@ -39,6 +48,7 @@ DEVKIT_MISSING = (
 )
 DEFAULT_SYNTH_SEED = 0
 DEFAULT_SPLIT = "val"
+PLANNER_TARGET = "nuplan_pidimt.nuplan.planner.PiDiMTPlanner"
 
 
 def _usage() -> str:
@@ -207,6 +217,136 @@ def summarize_runner_report(path: Path) -> str:
     return "\n".join(lines)
 
 
+def _first_reason(error: Any) -> str:
+    """The last non-empty line of a devkit ``error_message`` (a traceback): the exception and its message."""
+    lines = [line.strip() for line in str(error or "").splitlines() if line.strip()]
+    return lines[-1] if lines else "(no error message)"
+
+
+def runner_failures(path: Path) -> Tuple[int, int, Optional[str]]:
+    """(failed, total, first failure as ``scenario: reason``) of a devkit ``runner_report.parquet``."""
+    import pandas as pd
+
+    df = pd.read_parquet(path)
+    if "succeeded" not in df.columns:
+        return 0, len(df), None
+    failed = df[~df["succeeded"].astype(bool)]
+    if failed.empty:
+        return 0, len(df), None
+    row = failed.iloc[0]
+    scenario = row["scenario_name"] if "scenario_name" in failed.columns else "?"
+    return len(failed), len(df), f"{scenario}: {_first_reason(row.get('error_message'))}"
+
+
+def find_runner_reports(overrides: Sequence[str], since_s: float) -> List[Path]:
+    """``runner_report.parquet`` files written by this run (the same places as :func:`find_aggregator_parquets`)."""
+    roots = [o.split("=", 1)[1] for o in overrides if o.startswith("output_dir=")]
+    if not roots:
+        roots.append(os.environ.get("NUPLAN_EXP_ROOT", str(Path.home() / "nuplan" / "exp")))
+    uid = next((o.split("=", 1)[1] for o in overrides if o.lstrip("+").startswith("experiment_uid=")), None)
+    found = []
+    for r in roots:
+        for p in glob.glob(os.path.join(r, "**", "runner_report.parquet"), recursive=True):
+            if os.path.getmtime(p) >= since_s - 1.0 and (uid is None or uid in Path(p).parts):
+                found.append(Path(p))
+    return sorted(found, key=lambda p: os.path.getmtime(p))
+
+
+@contextlib.contextmanager
+def recording_runner_reports() -> Iterator[List[Path]]:
+    """While active, the paths of the runner reports the devkit saves (``save_runner_reports``) are appended to
+    the yielded list."""
+    saved: List[Path] = []
+    try:
+        utils = importlib.import_module("nuplan.planning.script.utils")
+    except ImportError:  # pragma: no cover - checked by main() before
+        yield saved
+        return
+    original = utils.save_runner_reports
+
+    def record(reports: Any, output_dir: Path, report_name: str) -> None:
+        original(reports, output_dir, report_name)
+        saved.append(Path(output_dir) / report_name)
+
+    utils.save_runner_reports = record
+    try:
+        yield saved
+    finally:
+        utils.save_runner_reports = original
+
+
+def _simulation_config_dir() -> Optional[Path]:
+    """The devkit's ``config/simulation`` folder (as ``run_simulation`` finds it), without importing the script."""
+    if os.environ.get("NUPLAN_HYDRA_CONFIG_PATH"):
+        return None  # a custom config tree: left to the devkit
+    spec = importlib.util.find_spec("nuplan.planning.script")
+    if spec is None or not spec.submodule_search_locations:
+        return None
+    path = Path(list(spec.submodule_search_locations)[0]) / "config" / "simulation"
+    return path if path.is_dir() else None
+
+
+def preflight_simulation(overrides: Sequence[str]) -> Optional[str]:
+    """Check every ``PiDiMTPlanner`` of the simulation config ``overrides`` compose to, before any simulation
+    (:func:`nuplan_pidimt.nuplan.planner.check_planner_setup`: settings, device, checkpoint). Returns the
+    problem (naming the planner) or None. A config that does not compose is left to the devkit to report."""
+    config_dir = _simulation_config_dir()
+    if config_dir is None:
+        return None
+    try:
+        from hydra import compose, initialize_config_dir
+        from omegaconf import OmegaConf
+
+        with initialize_config_dir(config_dir=str(config_dir), version_base=None):
+            cfg = compose("default_simulation", overrides=[o for o in overrides if not o.startswith("-")])
+        planners = OmegaConf.to_container(cfg.planner, resolve=True) if "planner" in cfg else {}
+    except Exception:  # noqa: BLE001 - the devkit itself reports what is wrong with the overrides
+        return None
+    from nuplan_pidimt.nuplan.planner import check_planner_setup
+
+    for name, node in (planners or {}).items():
+        if not isinstance(node, dict) or node.get("_target_") != PLANNER_TARGET:
+            continue
+        kwargs = {k: v for k, v in node.items() if not k.startswith("_")}
+        try:
+            check_planner_setup(**kwargs)
+        except Exception as e:  # noqa: BLE001 - whatever initialize() would fail on, reported up front
+            return f"planner.{name} cannot run ({type(e).__name__}): {e}"
+    return None
+
+
+def finish_simulation(code: int, overrides: Sequence[str], start_s: float, reports: Sequence[Path]) -> int:
+    """After ``run_simulation``: print the score and runtimes; the exit code (see the module docstring)."""
+    if code != 0:
+        print(f"nuplan: run_simulation failed (exit code {code}); see the log above", file=sys.stderr)
+        return code
+    parquets = find_aggregator_parquets(overrides, start_s)
+    if parquets:
+        print("\n=== closed-loop score (devkit aggregator) ===")
+        for p in parquets:
+            print(summarize_aggregator(p))
+    report: Optional[Path] = next((p for p in reversed(list(reports)) if p.is_file()), None)
+    if report is None:
+        found = find_runner_reports(overrides, start_s)
+        report = found[-1] if found else None
+    if report is not None:
+        print(summarize_runner_report(report))
+        failed, total, first = runner_failures(report)
+        if failed:
+            print(f"nuplan: {failed} of {total} simulations failed; first: {first} (full tracebacks in the log "
+                  f"above and in {report})", file=sys.stderr)
+            return 1
+    if not parquets:
+        if any(o.lstrip("+").lower() in ("run_metric=false", "run_metric=0") for o in overrides):
+            print("nuplan: no score (run_metric=false)")
+            return 0
+        where = "no runner report found either" if report is None else "the simulations succeeded"
+        print(f"nuplan: no score was produced: no aggregator parquet found for this run ({where}; "
+              f"run_metric=false turns metrics off on purpose)", file=sys.stderr)
+        return 1
+    return 0
+
+
 def run_script(name: str, overrides: List[str]) -> int:
     """Run a devkit hydra script's ``main`` with ``overrides`` as its command line; returns its exit code."""
     module = importlib.import_module(SCRIPTS[name])
@@ -239,19 +379,18 @@ def main(argv: Optional[List[str]] = None) -> int:
     if name == "run_simulation":
         overrides, env = embedded_default(overrides)
     os.environ.update(env)
+    simulating = name == "run_simulation" and not any(o in ("--help", "-h", "--cfg", "-c", "--info")
+                                                      for o in overrides)
+    if simulating:
+        problem = preflight_simulation(overrides)
+        if problem is not None:
+            print(f"nuplan: {problem}\nnuplan: no simulation was started", file=sys.stderr)
+            return 2
     start = time.time()
-    code = run_script(name, overrides)
-    if name == "run_simulation" and code == 0 and "--help" not in overrides and "-h" not in overrides:
-        parquets = find_aggregator_parquets(overrides, start)
-        if parquets:
-            print("\n=== closed-loop score (devkit aggregator) ===")
-            for p in parquets:
-                print(summarize_aggregator(p))
-            report = parquets[-1].parent.parent / "runner_report.parquet"
-            if report.is_file():
-                print(summarize_runner_report(report))
-        else:
-            print("nuplan: no aggregator parquet found for this run (run_metric=false?)")
+    with recording_runner_reports() as reports:
+        code = run_script(name, overrides)
+    if simulating:
+        return finish_simulation(code, overrides, start, reports)
     return code
 
 

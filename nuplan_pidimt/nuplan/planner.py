@@ -13,15 +13,22 @@ Per step (:meth:`PiDiMTPlanner.compute_planner_trajectory`), as numbered steps:
 
 It never kills a simulation: any failure (no lanes in range, empty route, non-finite output, an exception) gives
 a stopping trajectory along the current lane (:func:`~nuplan_pidimt.features.trajectory.fallback_plan`), logged
-once per reason and counted in the planner report (``fallback_flags`` per step).
+once per reason and counted in the planner report (``fallback_flags`` per step). An ego state it cannot use (a
+non-finite position or heading) gives a standstill at the last finite ego pose of the history, counted as
+``non-finite ego state``; with no finite pose at all it raises a :class:`PlannerFallback` saying so.
+
+Set-up problems are not fallbacks: a bad setting fails the constructor, and :func:`check_planner_setup` (run by
+``nuplan run_simulation`` before any simulation starts) checks the device and loads the checkpoint.
 """
 from __future__ import annotations
 
 import logging
+import math
+import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Set, Type
+from typing import Any, Dict, List, Mapping, Optional, Set, Tuple, Type
 
 import numpy as np
 import torch
@@ -35,16 +42,20 @@ from nuplan.planning.simulation.planner.planner_report import PlannerReport
 from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTrajectory
 from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory
 
-from nuplan_pidimt.config import CollisionGuidanceConfig, FeatureConfig, SpeedSmoothingConfig
+from nuplan_pidimt.config import CollisionGuidanceConfig, FeatureConfig, SpeedSmoothingConfig, check_bool, \
+    check_number
 from nuplan_pidimt.features.builder import build_features, collate, lanes_in_range, nearest_lane, scene_frame
 from nuplan_pidimt.features.raw import MapLane, RawScene
 from nuplan_pidimt.features.route import RouteCorrectionConfig
 from nuplan_pidimt.features.trajectory import fallback_plan, plan_dynamics, steering_angles
+from nuplan_pidimt.nuplan.debug_record import PlanDebugRecorder
 from nuplan_pidimt.nuplan.feature_builder import corrected_route, raw_scene_from_simulation
 
 logger = logging.getLogger(__name__)
 
 MODES = ("model", "refine_only")
+DEVICE_PATTERN = re.compile(r"auto|cpu|cuda|cuda:[0-9]+")
+NON_FINITE_EGO = "non-finite ego state"  # fallback reason of an ego pose with NaN / inf
 CHECKPOINT_DIRS = ("checkpoints",)  # searched package-relative, then at the repository root
 DEFAULT_CHECKPOINT_NAMES = ("pidimt.pt", "default.pt", "pidimt_small_synth.pt")  # first present wins
 
@@ -69,6 +80,9 @@ class PiDiMTPlannerConfig:
     smoothing_window: int = 3  # [steps] moving average over finite-difference velocities / accelerations
     route_search_depth: int = 8  # [edges] route correction BFS limit
     num_threads: Optional[int] = None  # torch intra-op threads (None: leave torch's setting alone)
+    # keep the network's plan, neighbour predictions and refinement proposals per step in planner.debug_record
+    # (the simulation log pickles the planner: `pidimt render` draws them)
+    debug_record: bool = False
     # collision constraint on the sampled plan: CollisionGuidanceConfig fields over its defaults (on by default;
     # None or enabled: false -> off)
     collision_guidance: Optional[Dict[str, Any]] = field(default_factory=lambda: {"enabled": True})
@@ -77,22 +91,28 @@ class PiDiMTPlannerConfig:
     speed_smoothing: Optional[Dict[str, Any]] = field(default_factory=lambda: {"enabled": True})
 
     def __post_init__(self) -> None:
+        own = "PiDiMTPlanner"
+        for name in ("collision_guidance", "speed_smoothing", "refine"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, Mapping):
+                raise ValueError(f"{own}.{name} must be a mapping of settings or null, got {value!r}")
         self.collision_config()  # a wrong key or value fails here, before any simulation starts
         self.smoothing_config()
-        if self.mode not in MODES:
-            raise ValueError(f"PiDiMTPlanner.mode must be one of {MODES}, got {self.mode!r}")
-        if not (self.device in ("auto", "cpu", "cuda") or self.device.startswith("cuda:")):
-            raise ValueError(f"PiDiMTPlanner.device must be auto|cpu|cuda|cuda:<i>, got {self.device!r}")
-        if self.solver_steps < 1:
-            raise ValueError(f"PiDiMTPlanner.solver_steps must be >= 1, got {self.solver_steps}")
-        if self.temperature < 0:
-            raise ValueError(f"PiDiMTPlanner.temperature must be >= 0, got {self.temperature}")
-        if self.fallback_decel_mps2 <= 0:
-            raise ValueError(f"PiDiMTPlanner.fallback_decel_mps2 must be > 0, got {self.fallback_decel_mps2}")
-        if self.smoothing_window < 1:
-            raise ValueError(f"PiDiMTPlanner.smoothing_window must be >= 1, got {self.smoothing_window}")
-        if self.num_threads is not None and self.num_threads < 1:
-            raise ValueError(f"PiDiMTPlanner.num_threads must be >= 1, got {self.num_threads}")
+        if not isinstance(self.mode, str) or self.mode not in MODES:
+            raise ValueError(f"{own}.mode must be one of {MODES}, got {self.mode!r}")
+        if not isinstance(self.device, str) or not DEVICE_PATTERN.fullmatch(self.device):
+            raise ValueError(f"{own}.device must be auto|cpu|cuda|cuda:<i>, got {self.device!r}")
+        if self.checkpoint_path is not None and not isinstance(self.checkpoint_path, str):
+            raise ValueError(f"{own}.checkpoint_path must be a path or null, got {self.checkpoint_path!r}")
+        check_number(own, "solver_steps", self.solver_steps, 1, integer=True)
+        check_number(own, "temperature", self.temperature, 0)
+        check_bool(own, "use_phnn", self.use_phnn, optional=True)
+        check_bool(own, "debug_record", getattr(self, "debug_record", False))
+        check_number(own, "seed", self.seed, integer=True)
+        check_number(own, "fallback_decel_mps2", self.fallback_decel_mps2, 0, low_open=True)
+        check_number(own, "smoothing_window", self.smoothing_window, 1, integer=True)
+        check_number(own, "route_search_depth", self.route_search_depth, 1, integer=True)
+        check_number(own, "num_threads", self.num_threads, 1, integer=True, optional=True)
 
     @property
     def refine_enabled(self) -> bool:
@@ -139,12 +159,47 @@ class PiDiMTPlannerReport(PlannerReport):
 
 
 def resolve_device(device: str) -> torch.device:
-    """``auto`` -> CUDA when available, else CPU; explicit CUDA without a GPU is an error."""
+    """``auto`` -> CUDA when available, else CPU; explicit CUDA without a GPU, or ``cuda:<i>`` with no device
+    ``i``, is an error."""
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    if device.startswith("cuda") and not torch.cuda.is_available():
-        raise RuntimeError(f"PiDiMTPlanner.device={device!r} but CUDA is not available (use device=auto or cpu)")
+    if device.startswith("cuda"):
+        if not torch.cuda.is_available():
+            raise RuntimeError(f"PiDiMTPlanner.device={device!r} but CUDA is not available (use device=auto or "
+                               f"cpu)")
+        count = torch.cuda.device_count()
+        index = int(device.split(":", 1)[1]) if ":" in device else 0
+        if index >= count:
+            raise RuntimeError(f"PiDiMTPlanner.device={device!r} but this machine has {count} CUDA device(s) "
+                               f"(cuda:0 .. cuda:{count - 1})")
     return torch.device(device)
+
+
+def check_planner_setup(**kwargs: Any) -> PiDiMTPlannerConfig:
+    """Everything :meth:`PiDiMTPlanner.initialize` could fail on, checked up front (``nuplan run_simulation``
+    calls it before the first simulation): the settings, the device, and in ``model`` mode the checkpoint, read
+    and built into the network on the CPU (every weight present and of the right shape).
+
+    :raises ValueError / TypeError: a bad setting. :raises RuntimeError: the device does not exist.
+    :raises FileNotFoundError, CheckpointError: the checkpoint is missing, truncated, corrupt or does not fit.
+    """
+    from nuplan_pidimt.checkpoint import build_model, load_checkpoint
+
+    cfg = PiDiMTPlannerConfig(**kwargs)
+    if cfg.mode == "model":
+        resolve_device(cfg.device)
+        build_model(load_checkpoint(resolve_checkpoint_path(cfg.checkpoint_path)), use_ema=True, device="cpu")
+    return cfg
+
+
+def _hydra_original_cwd() -> Optional[Path]:
+    """The working directory a hydra run started in (the devkit's scripts change into their output folder)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.cwd) if HydraConfig.initialized() else None
+    except Exception:  # noqa: BLE001 - no hydra, or no run: the current directory is the only one
+        return None
 
 
 def shipped_checkpoint_dirs() -> List[Path]:
@@ -160,13 +215,18 @@ def resolve_checkpoint_path(path: Optional[str]) -> Path:
       ``DEFAULT_CHECKPOINT_NAMES`` present, else the only ``*.pt`` there;
     * a bare file name that is not a file in the working directory (``pidimt_small_synth_stage2.pt``): that
       shipped checkpoint;
-    * anything else: the path itself (``~`` expanded); a missing file is reported by the loader.
+    * anything else: the path itself (``~`` expanded; a relative path not found here is looked up in the
+      directory a hydra run started in); a missing file is reported by the loader.
 
     :raises FileNotFoundError: naming the folders searched and what they hold.
     """
     dirs = shipped_checkpoint_dirs()
     if path:
         p = Path(path).expanduser()
+        if not p.is_absolute() and not p.is_file():  # relative to where the run started (hydra changes directory)
+            cwd = _hydra_original_cwd()
+            if cwd is not None and (cwd / p).is_file():
+                return cwd / p
         if p.is_file() or p.parent != Path("."):
             return p
         for d in dirs:
@@ -211,6 +271,8 @@ class PiDiMTPlanner(AbstractPlanner):
         self._feature_building_runtimes: List[float] = []
         self._inference_runtimes: List[float] = []
         self._fallback_flags: List[float] = []
+        self._last_finite_pose: Optional[Tuple[float, float, float]] = None
+        self.debug_record: Optional[PlanDebugRecorder] = None
 
     # --- AbstractPlanner ---------------------------------------------------------------------------------------
     def name(self) -> str:
@@ -228,6 +290,7 @@ class PiDiMTPlanner(AbstractPlanner):
         self._initialization = initialization
         self._route = None
         self._lane_cache = {}
+        self.debug_record = PlanDebugRecorder() if self._cfg.debug_record else None
         if self._cfg.num_threads is not None:
             torch.set_num_threads(self._cfg.num_threads)
         if self._cfg.mode == "model":
@@ -254,6 +317,9 @@ class PiDiMTPlanner(AbstractPlanner):
 
     def compute_planner_trajectory(self, current_input: PlannerInput) -> AbstractTrajectory:
         ego_state = current_input.history.current_state[0]
+        if _finite_pose(ego_state) is None:  # nothing can be planned from it: stand still where the ego last was
+            return InterpolatedTrajectory(self._unusable_ego_states(current_input, ego_state))
+        self._last_finite_pose = _finite_pose(ego_state)
         raw: Optional[RawScene] = None
         try:
             raw = self._raw_scene(current_input, ego_state)
@@ -303,6 +369,7 @@ class PiDiMTPlanner(AbstractPlanner):
         if not lanes_in_range(raw, self._features_cfg):
             raise PlannerFallback("no lanes in range")
         plan: Optional[np.ndarray] = None
+        neighbours: Optional[np.ndarray] = None  # for the debug record only
         if self._model is not None:
             from nuplan_pidimt.inference import sample_plans
 
@@ -320,14 +387,23 @@ class PiDiMTPlanner(AbstractPlanner):
             if frame is not None:  # route frame (s, d, relative heading) -> ego frame
                 plan = frame.poses_to_ego(plan)
             self._inference_runtimes.append(time.perf_counter() - t0)
+            if self.debug_record is not None:
+                neighbours = out.trajectories[0, 1:][out.agent_valid[0, 1:]].detach().cpu().numpy().astype(np.float64)
+                neighbours = frame.poses_to_ego(neighbours) if frame is not None else neighbours
             if not np.all(np.isfinite(plan)):
                 raise PlannerFallback("non-finite model output")
+        model_plan = plan
         if self._refiner is not None:
             plan = self._refiner.refine(plan, raw, current_input)
             if plan is None or not np.all(np.isfinite(plan)):
                 raise PlannerFallback("refinement gave no finite plan")
         if plan is None:
             raise PlannerFallback("no plan (mode has neither model nor refinement)")
+        if self.debug_record is not None:
+            ego = current_input.history.current_state[0]
+            self.debug_record.record(current_input.iteration.index, ego.time_point.time_us,
+                                     (ego.rear_axle.x, ego.rear_axle.y, ego.rear_axle.heading), model_plan, neighbours,
+                                     self._refiner.last_result if self._refiner is not None else None)
         return plan
 
     def _to_states(self, ego_state: EgoState, plan: np.ndarray) -> List[EgoState]:
@@ -355,14 +431,44 @@ class PiDiMTPlanner(AbstractPlanner):
             ))
         return states
 
-    def _fallback_states(self, ego_state: EgoState, raw: Optional[RawScene], reason: str) -> List[EgoState]:
-        """Decelerate along the current lane (or the current heading) at ``fallback_decel_mps2``."""
+    def _count_fallback(self, reason: str) -> None:
         self._fallback_flags.append(1.0)
         key = reason.split(":")[0]
         self._fallback_reasons[key] = self._fallback_reasons.get(key, 0) + 1
         if key not in self._logged_reasons:
             self._logged_reasons.add(key)
             logger.warning("PiDiMTPlanner fallback (logged once per reason): %s", reason)
+
+    def _unusable_ego_states(self, current_input: PlannerInput, ego_state: EgoState) -> List[EgoState]:
+        """A standstill at the last finite ego pose (this planner's, else the history's), counted as
+        :data:`NON_FINITE_EGO`; no finite pose at all -> :class:`PlannerFallback` naming the problem."""
+        axle = ego_state.rear_axle
+        self._count_fallback(f"{NON_FINITE_EGO}: rear axle x={axle.x}, y={axle.y}, heading={axle.heading}")
+        pose = self._last_finite_pose
+        if pose is None:
+            for state in reversed(list(current_input.history.ego_states)):
+                pose = _finite_pose(state)
+                if pose is not None:
+                    break
+        if pose is None:
+            raise PlannerFallback(f"{NON_FINITE_EGO} (rear axle x={axle.x}, y={axle.y}, heading={axle.heading}) "
+                                  f"and no earlier finite ego pose to stand still at: cannot plan")
+        return self._standstill_states(ego_state, pose)
+
+    def _standstill_states(self, ego_state: EgoState, pose: Tuple[float, float, float]) -> List[EgoState]:
+        """[current time] + T states at ``pose`` (global rear axle), at rest."""
+        dt, steps = self._features_cfg.future_dt_s, self._features_cfg.future_steps
+        params = ego_state.car_footprint.vehicle_parameters
+        t0_us = ego_state.time_point.time_us
+        return [EgoState.build_from_rear_axle(
+            rear_axle_pose=StateSE2(*pose), rear_axle_velocity_2d=StateVector2D(0.0, 0.0),
+            rear_axle_acceleration_2d=StateVector2D(0.0, 0.0), tire_steering_angle=0.0,
+            time_point=TimePoint(int(t0_us + round(k * dt * 1e6))), vehicle_parameters=params,
+            is_in_auto_mode=True, angular_vel=0.0, angular_accel=0.0) for k in range(steps + 1)]
+
+    def _fallback_states(self, ego_state: EgoState, raw: Optional[RawScene], reason: str) -> List[EgoState]:
+        """Decelerate along the current lane (or the current heading) at ``fallback_decel_mps2``."""
+        self._count_fallback(reason)
         pose = (ego_state.rear_axle.x, ego_state.rear_axle.y, ego_state.rear_axle.heading)
         speed = ego_state.dynamic_car_state.rear_axle_velocity_2d.x
         steps, dt = self._features_cfg.future_steps, self._features_cfg.future_dt_s
@@ -374,4 +480,15 @@ class PiDiMTPlanner(AbstractPlanner):
         except Exception as e:  # noqa: BLE001 - last resort: straight stop along the current heading
             logger.warning("PiDiMTPlanner fallback along the lane failed (%s: %s); stopping straight",
                            type(e).__name__, e)
+        try:
             return self._to_states(ego_state, fallback_plan(pose, speed, steps, dt, self._cfg.fallback_decel_mps2))
+        except Exception as e:  # noqa: BLE001 - the pose itself is finite (checked): stand still on it
+            logger.warning("PiDiMTPlanner straight stop failed (%s: %s); standing still", type(e).__name__, e)
+            return self._standstill_states(ego_state, pose)
+
+
+def _finite_pose(state: EgoState) -> Optional[Tuple[float, float, float]]:
+    """The rear axle's (x, y, heading) when all three are finite numbers, else None."""
+    axle = state.rear_axle
+    pose = (float(axle.x), float(axle.y), float(axle.heading))
+    return pose if all(math.isfinite(v) for v in pose) else None

@@ -39,12 +39,18 @@ Steps 2-4 run ``iterations`` times. With ``max_accel_mps2`` the same re-timing t
 length at ``v0 t + a_max t^2 / 2`` (``v0`` the current speed), whether or not anything is in the way: the
 network's starts from standstill reach 3 m/s^2, above nuPlan's comfort bound of 2.4 m/s^2 (measured). Frame 0
 (the current state) never moves. Everything is in the current ego frame, physical units; no devkit types.
+
+Crowds: only obstacles the plan runs into bound it, so each pass first finds them at the same time (frame k
+against time k: a bounding-circle test, then the exact one, :func:`_near_path`, :func:`_runs_into`) and pairs only
+those with every path pose (:func:`path_bounds`); the obstacles that depend on the scene alone (constant-velocity
+agents, static objects) are built once per scene. 300 agents in range cost about what 30 do (``pidimt bench model
+--collision --agents N``); the plans are those of pairing every obstacle.
 Glossary: B batch, T future frames, J obstacles, C circles per box.
 """
 from __future__ import annotations
 
 import dataclasses
-from typing import Mapping, Optional, Tuple
+from typing import Any, List, Mapping, Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -54,24 +60,30 @@ from nuplan_pidimt.physics.phnn import path_arclength, place_on_path, unit_vecto
 from nuplan_pidimt.schema import AgentChannel, StaticChannel
 
 
+def _circle_offsets(heading: Tensor, width: Tensor, length: Tensor, num: int) -> Tuple[Tensor, Tensor]:
+    """The circles of :func:`box_circles` relative to the box centre: (offsets [..., C, 2], radii [...])."""
+    radius = 0.5 * torch.maximum(width, length)
+    radius = torch.where(length > width, 0.5 * width, radius)
+    half_span = (0.5 * length - radius).clamp_min(0.0)  # [...]
+    if num == 1:
+        steps = torch.zeros((1,), dtype=heading.dtype, device=heading.device)
+    else:
+        steps = torch.linspace(-1.0, 1.0, num, dtype=heading.dtype, device=heading.device)
+    along = half_span.unsqueeze(-1) * steps  # [..., C]
+    return along.unsqueeze(-1) * heading.unsqueeze(-2), radius
+
+
 def box_circles(center: Tensor, heading: Tensor, width: Tensor, length: Tensor,
                 num: int) -> Tuple[Tensor, Tensor]:
     """Circles along boxes' long axes (inscribed: see the module docstring, step 1).
 
     :param center: [..., 2] box centres [m]. :param heading: [..., 2] unit (cos, sin) of the long axis.
-    :param width: [...] [m]. :param length: [...] [m].
+    :param width: [...] [m]. :param length: [...] [m] (both broadcast against ``center[..., 0]``).
     :returns: (centres [..., C, 2], radii [...]) with radius = width / 2 (or length / 2 for a box shorter than
         wide); the end circles are tangent to the box's front and rear edges (one circle: at the centre).
     """
-    radius = 0.5 * torch.maximum(width, length)
-    radius = torch.where(length > width, 0.5 * width, radius)
-    half_span = (0.5 * length - radius).clamp_min(0.0)  # [...]
-    if num == 1:
-        offsets = torch.zeros((1,), dtype=center.dtype, device=center.device)
-    else:
-        offsets = torch.linspace(-1.0, 1.0, num, dtype=center.dtype, device=center.device)
-    along = half_span.unsqueeze(-1) * offsets  # [..., C]
-    return center.unsqueeze(-2) + along.unsqueeze(-1) * heading.unsqueeze(-2), radius
+    offsets, radius = _circle_offsets(heading, width, length, num)
+    return center.unsqueeze(-2) + offsets, radius
 
 
 def path_bounds(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_c: Tensor, obs_r: Tensor,
@@ -89,9 +101,11 @@ def path_bounds(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_
         plan itself runs into obstacle j, i.e. at some time k its frame k is blocked by the obstacle ahead).
     """
     k = obs_c.shape[1]
-    delta = ego_c[:, None, :, :, None, None, :] - obs_c[:, :, None, None]  # [B, K, F, Ce, J, Co, 2]
-    a = (delta * ego_h[:, None, :, None, None, None, :]).sum(-1)  # [B, K, F, Ce, J, Co] along the ego heading
-    b2 = (delta * delta).sum(-1) - a * a  # lateral offset squared
+    # by components (no [..., 2] temporaries): [B, K, F, Ce, J, Co] ego circle - obstacle circle
+    dx = ego_c[:, None, :, :, None, None, 0] - obs_c[:, :, None, None, :, :, 0]
+    dy = ego_c[:, None, :, :, None, None, 1] - obs_c[:, :, None, None, :, :, 1]
+    a = dx * ego_h[:, None, :, None, None, None, 0] + dy * ego_h[:, None, :, None, None, None, 1]  # along heading
+    b2 = (dx * dx + dy * dy) - a * a  # lateral offset squared
     touch = ego_r[:, None, None, None, None, None] + obs_r[:, None, None, None, :, None]  # radii sum
     reach = touch + margin_m[:, None, None, None, None, None]
     blocked = (a < 0) & (b2 < touch * touch) & obs_valid[:, :, None, None, :, None]  # overlap laterally
@@ -131,6 +145,7 @@ class CollisionGuidance:
         self.features = features
         dt = features.future_dt_s
         self.num_frames = max(1, min(features.future_steps, int(round(cfg.horizon_s / dt))))
+        self._scene_cache: Optional[Tuple[Any, List[Tuple[Tensor, ...]]]] = None  # see _scene_obstacles
 
     def variant(self, **changes: object) -> "CollisionGuidance":
         """The same constraint with some :class:`CollisionGuidanceConfig` fields changed (itself when none is)."""
@@ -149,53 +164,63 @@ class CollisionGuidance:
         :returns: (centres [B, Tc, J, C, 2], radii [B, J], valid [B, Tc, J], current box centres [B, J, 2]) with
             Tc the checked frames.
         """
-        cfg, f = self.cfg, self.features
-        tc = self.num_frames
-        past, past_mask = batch["agents_past"], batch["agents_past_mask"]  # [B, A, V, 11], [B, A, V]
+        cfg = self.cfg
+        tc, nc = self.num_frames, cfg.circles_per_box
+        past = batch["agents_past"]  # [B, A, V, 11]
         b, dtype = past.shape[0], past.dtype
-        centres, heads, widths, lengths, valids, nows = [], [], [], [], [], []
+        # per group: circles [B, Tc, Jg, C, 2], radii [B, Jg], valid [B, Tc, Jg], current centres [B, Jg, 2]
+        groups: List[Tuple[Tensor, ...]] = []
         n_pred = 0 if neighbours is None else neighbours.shape[1]
-        if n_pred:
-            fut = neighbours[:, :, 1:tc + 1]  # [B, Np, Tc, 4]
-            centres.append(fut[..., 0:2])
-            heads.append(unit_vector(fut[..., 2:4]))
-            nows.append(neighbours[:, :, 0, 0:2])
-            cur = past[:, 1:1 + n_pred, -1]
-            widths.append(cur[..., AgentChannel.WIDTH])
-            lengths.append(cur[..., AgentChannel.LENGTH])
-            valids.append(neighbours_valid[:, :, None].expand(-1, -1, tc))
-        first_cv = 1 if cfg.constant_velocity_decoded else 1 + n_pred
-        if cfg.constant_velocity_others and past.shape[1] > first_cv:
-            cur = past[:, first_cv:, -1]  # [B, Jo, 11]
-            t = torch.arange(1, tc + 1, dtype=dtype, device=past.device) * f.future_dt_s  # [Tc]
-            xy = cur[..., None, 0:2] + t[None, None, :, None] * cur[..., None, AgentChannel.VX:AgentChannel.VY + 1]
-            centres.append(xy)
-            nows.append(cur[..., 0:2])
-            heads.append(unit_vector(cur[..., None, AgentChannel.COS:AgentChannel.SIN + 1]).expand(-1, -1, tc, -1))
-            widths.append(cur[..., AgentChannel.WIDTH])
-            lengths.append(cur[..., AgentChannel.LENGTH])
-            valids.append(past_mask[:, first_cv:, -1, None].expand(-1, -1, tc))
-        if cfg.static_objects and "static_objects" in batch:
-            st, st_mask = batch["static_objects"], batch["static_objects_mask"]  # [B, S, 10], [B, S]
-            centres.append(st[..., None, 0:2].expand(-1, -1, tc, -1))
-            nows.append(st[..., 0:2])
-            heads.append(unit_vector(st[..., None, StaticChannel.COS:StaticChannel.SIN + 1]).expand(-1, -1, tc, -1))
-            widths.append(st[..., StaticChannel.WIDTH])
-            lengths.append(st[..., StaticChannel.LENGTH])
-            valids.append(st_mask[:, :, None].expand(-1, -1, tc))
-        if not centres:
-            empty = torch.zeros((b, tc, 0, cfg.circles_per_box, 2), dtype=dtype, device=past.device)
+        if n_pred:  # the network's predicted futures: headings change over time
+            fut = neighbours[:, :, 1:tc + 1].transpose(1, 2)  # [B, Tc, Np, 4]
+            w, ln = past[:, 1:1 + n_pred, -1, AgentChannel.WIDTH], past[:, 1:1 + n_pred, -1, AgentChannel.LENGTH]
+            circles, radius = box_circles(fut[..., 0:2], unit_vector(fut[..., 2:4]), w[:, None], ln[:, None], nc)
+            valid = (neighbours_valid & _sized(w, ln))[:, None] & torch.isfinite(circles).all(-1).all(-1)
+            groups.append((circles, radius[:, 0], valid, neighbours[:, :, 0, 0:2]))
+        groups += self._scene_obstacles(batch, 1 if cfg.constant_velocity_decoded else 1 + n_pred)
+        if not groups:
+            empty = torch.zeros((b, tc, 0, nc, 2), dtype=dtype, device=past.device)
             none = torch.zeros((b, 0), dtype=dtype, device=past.device)
             return (empty, none, torch.zeros((b, tc, 0), dtype=torch.bool, device=past.device),
                     torch.zeros((b, 0, 2), dtype=dtype, device=past.device))
-        centre = torch.cat(centres, dim=1)  # [B, J, Tc, 2]
-        head = torch.cat(heads, dim=1)
-        width, length = torch.cat(widths, dim=1), torch.cat(lengths, dim=1)  # [B, J]
-        valid = torch.cat(valids, dim=1)  # [B, J, Tc]
-        circles, radius = box_circles(centre, head, width[:, :, None].expand_as(centre[..., 0]),
-                                      length[:, :, None].expand_as(centre[..., 0]), cfg.circles_per_box)
-        valid = valid & torch.isfinite(circles).all(-1).all(-1) & (width > 0)[:, :, None] & (length > 0)[:, :, None]
-        return circles.transpose(1, 2), radius[:, :, 0], valid.transpose(1, 2), torch.cat(nows, dim=1)
+        return (torch.cat([g[0] for g in groups], dim=2), torch.cat([g[1] for g in groups], dim=1),
+                torch.cat([g[2] for g in groups], dim=2), torch.cat([g[3] for g in groups], dim=1))
+
+    def _scene_obstacles(self, batch: Mapping[str, Tensor], first_cv: int) -> List[Tuple[Tensor, ...]]:
+        """The obstacle groups that depend on the scene only (agents from ``first_cv`` on at constant velocity,
+        static objects), as :meth:`obstacles` builds them; kept for the next call on the same, unmodified
+        tensors (the sampler constrains every solver step of one scene)."""
+        cfg, f = self.cfg, self.features
+        tc, nc = self.num_frames, cfg.circles_per_box
+        past, past_mask = batch["agents_past"], batch["agents_past_mask"]  # [B, A, V, 11], [B, A, V]
+        inputs = [past, past_mask] + ([batch["static_objects"], batch["static_objects_mask"]]
+                                      if cfg.static_objects and "static_objects" in batch else [])
+        key = (first_cv, [(x, x._version) for x in inputs])
+        cached = self._scene_cache
+        if cached is not None and cached[0][0] == key[0] and len(cached[0][1]) == len(key[1]) and all(
+                a is x and va == vx for (a, va), (x, vx) in zip(cached[0][1], key[1])):
+            return cached[1]
+        groups: List[Tuple[Tensor, ...]] = []
+        if cfg.constant_velocity_others and past.shape[1] > first_cv:
+            # constant velocity along a fixed heading: the circles' offsets from the box centre are computed once
+            # and added to the centre of every checked time
+            cur = past[:, first_cv:, -1]  # [B, Jo, 11]
+            w, ln = cur[..., AgentChannel.WIDTH], cur[..., AgentChannel.LENGTH]
+            t = torch.arange(1, tc + 1, dtype=past.dtype, device=past.device) * f.future_dt_s  # [Tc]
+            xy = cur[:, None, :, 0:2] + t[None, :, None, None] * cur[:, None, :, AgentChannel.VX:AgentChannel.VY + 1]
+            offsets, radius = _circle_offsets(unit_vector(cur[..., AgentChannel.COS:AgentChannel.SIN + 1]), w, ln, nc)
+            circles = xy.unsqueeze(-2) + offsets[:, None]  # [B, Tc, Jo, C, 2]
+            now_ok = past_mask[:, first_cv:, -1] & _sized(w, ln) & torch.isfinite(offsets).all(-1).all(-1)
+            groups.append((circles, radius, now_ok[:, None] & torch.isfinite(xy).all(-1), cur[..., 0:2]))
+        if cfg.static_objects and "static_objects" in batch:
+            st, st_mask = batch["static_objects"], batch["static_objects_mask"]  # [B, S, 10], [B, S]
+            w, ln = st[..., StaticChannel.WIDTH], st[..., StaticChannel.LENGTH]
+            circles, radius = box_circles(st[..., 0:2], unit_vector(st[..., StaticChannel.COS:StaticChannel.SIN + 1]),
+                                          w, ln, nc)  # [B, S, C, 2]: the same at every time
+            valid = (st_mask & _sized(w, ln) & torch.isfinite(circles).all(-1).all(-1))[:, None].expand(-1, tc, -1)
+            groups.append((circles[:, None].expand(-1, tc, -1, -1, -1), radius, valid, st[..., 0:2]))
+        self._scene_cache = (key, groups)
+        return groups
 
     def ego_circles(self, plan: Tensor, batch: Mapping[str, Tensor]) -> Tuple[Tensor, Tensor, Tensor]:
         """Ego circles of plan frames: (centres [B, F, C, 2], radius [B], unit heading [B, F, 2])."""
@@ -240,15 +265,25 @@ class CollisionGuidance:
         times = times * self.features.future_dt_s  # [T]
         plan = ego_plan
         total = torch.zeros(ego_plan.shape[0], ego_plan.shape[1] - 1, dtype=ego_plan.dtype, device=ego_plan.device)
-        # obstacles that may block the path: computed once, since the re-timed plans stay on this path
         ego_c, _, ego_h = self.ego_circles(plan[:, :tc + 1], batch)
-        near = _near_path(ego_c, ego_r, obs_c, obs_r, obs_valid, float(margin.max()))  # [J] any in the batch
-        for i in range(self.cfg.iterations if bool(near.any()) else 0):
+        extent = _extent(obs_c, obs_r[:, None]) if obs_c.shape[2] else None
+        for i in range(self.cfg.iterations if obs_c.shape[2] else 0):
             if i:  # the circles of the plan the previous pass re-timed
                 ego_c, _, ego_h = self.ego_circles(plan[:, :tc + 1], batch)
             arc, _ = path_arclength(plan[..., 0:2])  # [B, 1 + T]
-            bound, conflict = path_bounds(ego_c, ego_r, ego_h, arc[:, :tc + 1], obs_c[:, :, near], obs_r[:, near],
-                                          obs_valid[:, :, near], margin)
+            # only obstacles the plan runs into bound it (path_bounds' conflict): a cheap conservative test at the
+            # same time, then the exact one on those left, then the full pose x time pairing on the conflicting
+            # ones only (a crowd costs its few conflicting obstacles, not all of them; same bounds)
+            near = _near_path(ego_c, ego_r, obs_c, obs_r, obs_valid, float(margin.max()), obs_extent=extent)  # [J]
+            idx = near.nonzero()[:, 0]
+            if idx.numel():
+                hit = _runs_into(ego_c, ego_r, ego_h, arc[:, :tc + 1], obs_c[:, :, idx], obs_r[:, idx],
+                                 obs_valid[:, :, idx], margin)  # [B, J'] exactly path_bounds' conflict
+                idx = idx[hit.any(0)]
+            if idx.numel() == 0:
+                break
+            bound, conflict = path_bounds(ego_c, ego_r, ego_h, arc[:, :tc + 1], obs_c[:, :, idx], obs_r[:, idx],
+                                          obs_valid[:, :, idx], margin)
             if not bool(conflict.any()):
                 break
             bound = torch.where(conflict[:, None, :], bound, torch.full_like(bound, float("inf"))).amin(-1)
@@ -271,27 +306,61 @@ class CollisionGuidance:
         return plan, total
 
 
-def _near_path(ego_c: Tensor, ego_r: Tensor, obs_c: Tensor, obs_r: Tensor, obs_valid: Tensor, margin_m: float,
-               stride: int = 2) -> Tensor:
-    """[J] True for obstacles whose circles may come within reach of a path pose at a checked time: a cheap,
-    conservative pre-filter of :func:`path_bounds`.
+def _extent(circles: Tensor, radius: Tensor) -> Tuple[Tensor, Tensor]:
+    """Bounding circles of boxes' circle rows: (centres [..., 2], radii [...]).
 
-    Box centres are compared against the bounding radius of each box's circles, on every ``stride``-th path pose
-    and obstacle time; the pads (how far any pose or time is from its strided representative) keep it
-    conservative: an obstacle it drops cannot block any pose.
-
-    :param ego_c: [B, F, Ce, 2]. :param obs_c: [B, K, J, Co, 2]. :param obs_valid: [B, K, J].
+    :func:`box_circles` puts a box's circles on a segment, symmetric about its centre: every circle centre is
+    within half the end circles' distance of their midpoint. :param circles: [..., C, 2]. :param radius: [...]
+    (broadcast).
     """
-    ego_mid, obs_mid = ego_c.mean(-2), obs_c.mean(-2)  # [B, F, 2], [B, K, J, 2]
-    ego_span = (ego_c - ego_mid.unsqueeze(-2)).norm(dim=-1).amax(-1).amax(-1) + ego_r  # [B]
-    obs_span = (obs_c - obs_mid.unsqueeze(-2)).norm(dim=-1).amax(-1).amax(1) + obs_r  # [B, J]
-    rep_f = (torch.arange(ego_mid.shape[1], device=ego_c.device) // stride) * stride
-    rep_k = (torch.arange(obs_mid.shape[1], device=obs_c.device) // stride) * stride
-    ego_pad = (ego_mid - ego_mid[:, rep_f]).norm(dim=-1).amax(-1)  # [B]
-    obs_pad = (obs_mid - obs_mid[:, rep_k]).norm(dim=-1).amax(1)  # [B, J]
-    d = (ego_mid[:, None, ::stride, None] - obs_mid[:, ::stride, None]).norm(dim=-1).amin(2).amin(1)  # [B, J]
-    reach = ego_span[:, None] + ego_pad[:, None] + obs_span + obs_pad + margin_m
-    return ((d < reach) & obs_valid.any(1)).any(0)
+    mid = 0.5 * (circles[..., 0, :] + circles[..., -1, :])
+    return mid, 0.5 * (circles[..., -1, :] - circles[..., 0, :]).norm(dim=-1) + radius
+
+
+def _near_path(ego_c: Tensor, ego_r: Tensor, obs_c: Tensor, obs_r: Tensor, obs_valid: Tensor, margin_m: float,
+               slack_m: float = 1e-3, obs_extent: Optional[Tuple[Tensor, Tensor]] = None) -> Tensor:
+    """[J] True for obstacles that may come within reach of the ego at the same checked time: a cheap,
+    conservative pre-filter of :func:`path_bounds`' conflict (an obstacle it drops is run into at no time, so it
+    bounds nothing).
+
+    The plan runs into obstacle j only if at some time k an ego circle of frame k is within
+    ``r_ego + r_obstacle + margin`` of one of j's circles at time k; the bounding circles of the two boxes
+    (:func:`_extent`) are compared at the same time (plus ``slack_m`` against rounding). Cost: B K J distances,
+    against path_bounds' B K F Ce J Co pairs.
+
+    :param ego_c: [B, F, Ce, 2] (frame f = time f). :param obs_c: [B, K, J, Co, 2] at times 1..K.
+    :param obs_valid: [B, K, J]. :param obs_extent: ``_extent(obs_c, obs_r[:, None])`` when already computed.
+    """
+    k = obs_c.shape[1]
+    ego_mid, ego_span = _extent(ego_c[:, 1:k + 1], ego_r[:, None])  # [B, K, 2], [B, K]
+    obs_mid, obs_span = obs_extent if obs_extent is not None else _extent(obs_c, obs_r[:, None])  # [B, K, J(, 2)]
+    d = (ego_mid[:, :, None] - obs_mid).norm(dim=-1)  # [B, K, J]
+    reach = ego_span[:, :, None] + obs_span + (margin_m + slack_m)
+    return ((d < reach) & obs_valid).any(1).any(0)
+
+
+def _runs_into(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_c: Tensor, obs_r: Tensor,
+               obs_valid: Tensor, margin_m: Tensor) -> Tensor:
+    """[B, J] :func:`path_bounds`' ``conflict`` alone: the same arithmetic on the same-time pairs only (frame k
+    against the obstacle at time k), K pairs per obstacle instead of K x F. Arguments as :func:`path_bounds`."""
+    k = obs_c.shape[1]
+    c, h = ego_c[:, 1:k + 1], ego_h[:, 1:k + 1]  # [B, K, Ce, 2], [B, K, 2]
+    dx = c[:, :, :, None, None, 0] - obs_c[:, :, None, :, :, 0]  # [B, K, Ce, J, Co]
+    dy = c[:, :, :, None, None, 1] - obs_c[:, :, None, :, :, 1]
+    a = dx * h[:, :, None, None, None, 0] + dy * h[:, :, None, None, None, 1]
+    b2 = (dx * dx + dy * dy) - a * a
+    touch = ego_r[:, None, None, None, None] + obs_r[:, None, None, :, None]
+    reach = touch + margin_m[:, None, None, None, None]
+    blocked = (a < 0) & (b2 < touch * touch) & obs_valid[:, :, None, :, None]
+    s = arc_s[:, 1:k + 1]  # [B, K]
+    own = s[:, :, None, None, None] - (a + torch.sqrt((reach * reach - b2).clamp_min(0.0)))
+    own = torch.where(blocked, own, torch.full_like(own, float("inf"))).amin(dim=(2, 4))  # [B, K, J]
+    return (own < s[:, :, None]).any(dim=1)
+
+
+def _sized(width: Tensor, length: Tensor) -> Tensor:
+    """True for a real box (both sides > 0)."""
+    return (width > 0) & (length > 0)
 
 
 def _overlaps_now(ego_c: Tensor, ego_r: Tensor, obs_c: Tensor, obs_r: Tensor) -> Tensor:

@@ -162,4 +162,4 @@ def refine(inputs: RefineInputs, cfg: Optional[RefineConfig] = None) -> RefineRe
     return RefineResult(trajectory=trajectory, kind=kind, best_index=best_index, scores=result.scores,
                         proposal_kinds=proposals.kinds, emergency_brake=emergency, metrics=metrics,
                         timings_ms=timings, proposal_lateral_offsets_m=proposals.lateral_offsets_m,
-                        proposal_speed_fractions=proposals.speed_fractions)
+                        proposal_speed_fractions=proposals.speed_fractions, proposal_poses=proposals.poses)

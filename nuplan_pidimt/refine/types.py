@@ -206,6 +206,7 @@ class RefineResult:
     :ivar emergency_brake: True when the emergency brake replaced the best proposal.
     :ivar metrics: per-metric arrays [N] (names as in :mod:`nuplan_pidimt.refine.scoring`).
     :ivar proposal_lateral_offsets_m, proposal_speed_fractions: [N] (NaN for the raw learned plan).
+    :ivar proposal_poses: [N, T+1, 3] the proposals' reference poses (x, y, heading, row 0 = now), for pictures.
     """
 
     trajectory: np.ndarray
@@ -218,3 +219,4 @@ class RefineResult:
     timings_ms: dict = field(default_factory=dict)
     proposal_lateral_offsets_m: np.ndarray = field(default_factory=lambda: np.zeros(0))
     proposal_speed_fractions: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    proposal_poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 0, 3)))

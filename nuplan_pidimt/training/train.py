@@ -4,6 +4,9 @@ Examples::
 
     pidimt train output_dir=runs/small data.train_cache=cache/train data.val_cache=cache/val
     pidimt train output_dir=runs/small ... resume=true              # continue after an interruption
+
+A fresh run into an ``output_dir`` that already holds checkpoints is refused (resume=true, or a new folder).
+SIGTERM saves a checkpoint after the current step and exits with 143 (128 + 15).
     torchrun --nproc_per_node=8 -m nuplan_pidimt.training.train output_dir=... model_preset=base
 """
 from __future__ import annotations
@@ -38,6 +41,8 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     def task(cfg: Any) -> int:
         summary = train_from_config(cfg)
+        if summary.get("signal"):  # stopped by SIGTERM (checkpoint saved): the shell's code for that signal
+            return 128 + int(summary["signal"])
         return 0 if summary["steps"] > 0 else 1
 
     return run_hydra_app("pidimt", list(argv if argv is not None else []), task, prog="pidimt train")

@@ -15,6 +15,13 @@ sampled with :func:`~nuplan_pidimt.inference.sample_plans` (10 DPM-Solver++ step
 and the full training state (optimiser, scheduler, scaler, EMA, RNG states, sampler epoch and position), so
 ``resume`` continues bit-exactly on CPU.
 
+Runs do not mix: a fresh run (no ``resume`` / ``resume_from``) into an ``output_dir`` whose ``checkpoints/`` holds
+``last.pt`` or ``step_*.pt`` is refused; pruning keeps the newest ``keep_checkpoints`` step files of this run by
+step number (files it wrote and the ones up to the step it resumed from; another run's files are left alone);
+temporary files of a save that was killed are removed at the next start. SIGTERM stops after the current step
+with a checkpoint (``fit`` returns ``signal`` in its summary; ``pidimt train`` then exits with 128 + the signal
+number); a second SIGTERM kills at once.
+
 Data parallelism: processes are initialised from the ``torchrun`` environment (``WORLD_SIZE``, ``RANK``,
 ``LOCAL_RANK``); each reads its part of every epoch through a :class:`ResumableDistributedSampler`; gradients are
 all-reduced explicitly after ``backward`` (equivalent to DDP's averaging, and independent of how the loss calls
@@ -33,10 +40,13 @@ import logging
 import math
 import os
 import random
+import re
+import signal
+import threading
 import time
 from dataclasses import replace
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Tuple
+from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Set, Tuple
 
 import numpy as np
 import torch
@@ -56,6 +66,7 @@ from nuplan_pidimt.training.train_config import TrainConfig
 logger = logging.getLogger(__name__)
 
 LossFn = Callable[..., Tuple[Tensor, Dict[str, float]]]
+STEP_FILE = re.compile(r"step_(\d+)\.pt")
 SampleFn = Callable[..., Any]
 
 
@@ -241,6 +252,13 @@ class Trainer:
             torch.set_num_threads(int(cfg.num_threads))
         self.out_dir = Path(cfg.output_dir)
         self.ckpt_dir = self.out_dir / "checkpoints"
+        if not (cfg.resume or cfg.resume_from):
+            self._refuse_existing_run()
+        if self.is_main:
+            self._remove_stale_temporaries()
+        self._written_steps: Set[int] = set()  # step files this run wrote
+        self._history_step = 0  # step files up to this one are the history this run continues (resume)
+        self._stop_signal: Optional[int] = None  # set by the SIGTERM handler during fit()
         if loss_fn is None:
             from nuplan_pidimt.diffusion.loss import diffusion_loss as loss_fn
         if sample_fn is None:
@@ -337,6 +355,38 @@ class Trainer:
             self._resume(resume_path)
 
     # --- setup helpers -------------------------------------------------------------------------------------------
+    def _step_files(self) -> List[Tuple[int, Path]]:
+        """(step, path) of the ``step_<n>.pt`` files in the checkpoint folder, by step number."""
+        found = []
+        for f in self.ckpt_dir.glob("step_*.pt"):
+            m = STEP_FILE.fullmatch(f.name)
+            if m:
+                found.append((int(m.group(1)), f))
+        return sorted(found)
+
+    def _refuse_existing_run(self) -> None:
+        """A fresh run must not write into another run's checkpoints (it would overwrite ``last.pt`` and
+        same-numbered step files, and pruning would mix the two runs)."""
+        existing = [f.name for _, f in self._step_files()] + (["last.pt"] if (self.ckpt_dir / "last.pt").exists()
+                                                              else [])
+        if existing:
+            shown = existing[:5] + (["..."] if len(existing) > 5 else [])
+            raise ValueError(f"output_dir {self.out_dir} already holds checkpoints of a run ({', '.join(shown)} in "
+                             f"{self.ckpt_dir}): continue that run with resume=true, or train into a new "
+                             f"output_dir (a fresh run here would overwrite them)")
+
+    def _remove_stale_temporaries(self) -> None:
+        """Temporary files of a save that was killed (``.<name>.<random>.tmp`` from atomic_write, the
+        ``.last.pt.link`` of the last.pt update): never a checkpoint, so removed."""
+        if not self.ckpt_dir.is_dir():
+            return
+        for f in list(self.ckpt_dir.glob(".*.tmp")) + list(self.ckpt_dir.glob(".last.pt.link")):
+            try:
+                f.unlink()
+                logger.info("removed %s, left by an interrupted checkpoint save", f)
+            except FileNotFoundError:  # pragma: no cover - removed meanwhile
+                pass
+
     def _pick_device(self, name: str) -> torch.device:
         if name == "auto":
             if torch.cuda.is_available():
@@ -550,6 +600,7 @@ class Trainer:
                               provenance=self.provenance())
             save_checkpoint(target, ckpt, training_state=self.training_state())
             if path is None:
+                self._written_steps.add(self.step)
                 last = self.ckpt_dir / "last.pt"
                 tmp = self.ckpt_dir / ".last.pt.link"
                 if tmp.exists():
@@ -562,8 +613,11 @@ class Trainer:
         return target
 
     def _prune(self) -> None:
-        files = sorted(self.ckpt_dir.glob("step_*.pt"))
-        for f in files[:-max(1, self.cfg.keep_checkpoints)]:
+        """Keep this run's newest ``keep_checkpoints`` step files by step number (files it wrote, and those up to
+        the step it resumed from); files of another run (e.g. one that went further before this one resumed from
+        an earlier checkpoint) are neither counted nor deleted."""
+        mine = [(n, f) for n, f in self._step_files() if n in self._written_steps or n <= self._history_step]
+        for _, f in mine[:-max(1, self.cfg.keep_checkpoints)]:
             f.unlink()
 
     def _resume(self, path: str) -> None:
@@ -585,6 +639,11 @@ class Trainer:
         self.scheduler.load_state_dict(state["scheduler"])
         self.scaler.load_state_dict(state["scaler"])
         self.step = int(state["step"])
+        self._history_step = self.step
+        later = [f.name for n, f in self._step_files() if n > self.step]
+        if later and self.is_main:
+            logger.warning("%s holds step files beyond the resumed step %d (%s): another run's, left alone and "
+                           "overwritten where this run saves the same step", self.ckpt_dir, self.step, later)
         self.epoch = int(state["epoch"])
         self.batch_in_epoch = int(state["batch_in_epoch"])
         self.wall_s = float(state.get("wall_s", 0.0))
@@ -658,6 +717,8 @@ class Trainer:
         window_t, window_steps = time.perf_counter(), 0
         stopped_early = False
         last_saved = -1
+        self._stop_signal = None
+        previous = self._install_stop_handler()
         try:
             while self.step < self.total_steps and not stopped_early:
                 for batch in self._epoch_loader():
@@ -688,6 +749,10 @@ class Trainer:
                         last_saved = self.step
                     if cfg.max_wall_s is not None and self.wall_s >= cfg.max_wall_s:
                         stopped_early = self.step < self.total_steps
+                    if self._stop_requested():
+                        stopped_early = True
+                        if self._stop_signal is None:  # another rank was signalled
+                            self._stop_signal = int(signal.SIGTERM)
                     if self.step >= self.total_steps or stopped_early:
                         break
             if not stopped_early:
@@ -696,19 +761,55 @@ class Trainer:
             if last_saved != self.step:
                 self.save()
         finally:
+            self._restore_stop_handler(previous)
             if bar is not None:
                 bar.close()
             if metrics is not None:
                 metrics.close()
         summary = {"steps": self.step, "total_steps": self.total_steps, "epochs": self.epoch,
                    "wall_time_s": self.wall_s, "stopped_early": stopped_early, "val": self.last_val,
-                   "peak_rss_mb": peak_rss_mb(), "checkpoint": str(self.ckpt_dir / "last.pt")}
+                   "peak_rss_mb": peak_rss_mb(), "checkpoint": str(self.ckpt_dir / "last.pt"),
+                   "signal": self._stop_signal}
         if self.is_main:
             logger.info("training finished: %s", summary)
+            why = ""
+            if self._stop_signal is not None:
+                why = f" (stopped by {signal.Signals(self._stop_signal).name}; resume=true continues)"
+            elif stopped_early:
+                why = " (stopped at max_wall_s; resume=true continues)"
             print(f"pidimt train: step {self.step}/{self.total_steps}, wall {self.wall_s:.0f} s, "
-                  f"val {self.last_val}, checkpoint {self.ckpt_dir / 'last.pt'}"
-                  + (" (stopped at max_wall_s; resume=true continues)" if stopped_early else ""), flush=True)
+                  f"val {self.last_val}, checkpoint {self.ckpt_dir / 'last.pt'}" + why, flush=True)
         return summary
+
+    # --- stopping on SIGTERM -------------------------------------------------------------------------------------
+    def _install_stop_handler(self) -> Any:
+        """SIGTERM -> stop after the current step with a checkpoint; the handler then steps aside, so a second
+        SIGTERM acts as before it (kills). Only from the main thread (signal handlers live there)."""
+        if threading.current_thread() is not threading.main_thread():
+            return None
+        previous = signal.getsignal(signal.SIGTERM)
+
+        def on_term(signum: int, frame: Any) -> None:
+            self._stop_signal = signum
+            signal.signal(signal.SIGTERM, previous if previous is not None else signal.SIG_DFL)
+            logger.warning("received %s: saving a checkpoint after this step, then stopping (again to kill now)",
+                           signal.Signals(signum).name)
+
+        signal.signal(signal.SIGTERM, on_term)
+        return previous
+
+    @staticmethod
+    def _restore_stop_handler(previous: Any) -> None:
+        if previous is not None and threading.current_thread() is threading.main_thread():
+            signal.signal(signal.SIGTERM, previous)
+
+    def _stop_requested(self) -> bool:
+        """A stop signal on this process (or, under torchrun, on any: every rank stops at the same step)."""
+        if self.world <= 1:
+            return self._stop_signal is not None
+        flag = torch.tensor([1.0 if self._stop_signal is not None else 0.0], device=self.device)
+        dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+        return bool(flag.item() > 0)
 
     def _log_val(self, metrics: Optional[MetricLogger]) -> None:
         if self.val_set is None:

@@ -1,0 +1,1 @@
+"""Pictures of simulated scenarios (`pidimt render`) and control plots (`pidimt plot control`)."""
