@@ -49,7 +49,7 @@ def test_embedded_default_overrides(monkeypatch, tmp_path):
     for group in ("scenario_filter", "scenario_builder"):
         (root / "config" / group).mkdir(parents=True)
         (root / "config" / group / "synth_val.yaml").write_text("{}\n")
-    monkeypatch.setattr(cli, "synthetic_benchmark", lambda seed: root)
+    monkeypatch.setattr(cli, "synthetic_benchmark", lambda seed, split="val": root)
     ov, env = cli.embedded_default(["planner.pidimt.solver_steps=5", "worker=ray_distributed"])
     assert env["NUPLAN_DATA_ROOT"] == str(root) and env["NUPLAN_MAPS_ROOT"] == str(root / "maps")
     assert env["NUPLAN_EXP_ROOT"] == str(tmp_path / "exp")
@@ -57,6 +57,30 @@ def test_embedded_default_overrides(monkeypatch, tmp_path):
     assert f"file://{root / 'config'}]" in next(o for o in ov if o.startswith("hydra.searchpath="))
     assert "planner=pidimt" in ov and "+simulation=closed_loop_nonreactive_agents" in ov
     assert "worker=sequential" not in ov and ov[-2:] == ["planner.pidimt.solver_steps=5", "worker=ray_distributed"]
+
+
+def test_embedded_generalisation_split_is_one_override_away(monkeypatch, tmp_path):
+    monkeypatch.delenv("NUPLAN_DATA_ROOT", raising=False)
+    monkeypatch.setenv("NUPLAN_PIDIMT_CACHE", str(tmp_path))
+    asked = []
+    roots = {"val": tmp_path / "bench", "gen": tmp_path / "bench-gen"}
+    for split, root in roots.items():
+        for group in ("scenario_filter", "scenario_builder"):
+            (root / "config" / group).mkdir(parents=True)
+            (root / "config" / group / f"synth_{split}.yaml").write_text("{}\n")
+
+    def fake_benchmark(seed, split="val"):
+        asked.append(split)
+        return roots[split]
+
+    monkeypatch.setattr(cli, "synthetic_benchmark", fake_benchmark)
+    ov, env = cli.embedded_default(["scenario_filter=synth_gen"])
+    assert asked == ["gen"] and env["NUPLAN_DATA_ROOT"] == str(roots["gen"])
+    assert "scenario_builder=synth_gen" in ov and "scenario_filter=synth_val" not in ov
+    assert cli.embedded_split(["planner=pidimt"]) == "val"
+    with pytest.raises(ValueError, match="synth_nope"):
+        cli.embedded_default(["scenario_filter=synth_nope"])
+    assert cli.main(["run_simulation", "scenario_filter=synth_nope"]) == 2
 
 
 def test_summary_reads_the_final_score_row(tmp_path):

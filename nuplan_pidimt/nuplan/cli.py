@@ -7,7 +7,8 @@ through the same way (``nuplan run_metric_aggregator ...``, see :data:`SCRIPTS`)
 **Embedded default.** With no data configured (no ``NUPLAN_DATA_ROOT`` and no ``scenario_builder`` override),
 ``run_simulation`` uses the project's synthetic nuPlan-format benchmark: generated on first use into
 ``$NUPLAN_PIDIMT_CACHE`` (default ``~/.cache/nuplan_pidimt``) as ``synth-<version>-<source hash>-<seed>``,
-its val split, the
+its val split (``scenario_filter=synth_gen``: the generalisation split of held-out world families, generated on
+first use into a folder of its own; also ``synth_train``, ``synth_test``), the
 shipped checkpoint, ``planner=pidimt``, ``worker=sequential`` and NR mode unless overridden. The run ends by
 printing the closed-loop score (the aggregator's ``final_score`` row: CLS and per-metric means).
 
@@ -48,6 +49,8 @@ DEVKIT_MISSING = (
 )
 DEFAULT_SYNTH_SEED = 0
 DEFAULT_SPLIT = "val"
+EMBEDDED_SPLITS = ("train", "val", "test", "gen")  # scenario_filter=synth_<split> with the embedded default
+GEN_SPLIT_SIZE = 42  # scenarios of the embedded generalisation split
 PLANNER_TARGET = "nuplan_pidimt.nuplan.planner.PiDiMTPlanner"
 
 
@@ -89,21 +92,38 @@ def synth_cache_key() -> str:
     return f"{getattr(synth, 'SYNTH_VERSION', '0')}-{h.hexdigest()}"
 
 
-def synthetic_benchmark(seed: int = DEFAULT_SYNTH_SEED) -> Path:
-    """The synthetic benchmark's folder, generated on first use (``nuplan_pidimt.synth.generate_benchmark``)."""
+def synthetic_benchmark(seed: int = DEFAULT_SYNTH_SEED, split: str = DEFAULT_SPLIT) -> Path:
+    """The synthetic benchmark's folder, generated on first use (``nuplan_pidimt.synth.generate_benchmark``).
+
+    ``split="gen"`` gives the generalisation split (held-out world families, :data:`GEN_SPLIT_SIZE` scenarios),
+    generated on first use into a folder of its own so that the default benchmark stays quick to make."""
     from nuplan_pidimt import synth
 
-    out = cache_root() / f"synth-{synth_cache_key()}-{seed}"
+    gen = split == "gen"
+    out = cache_root() / (f"synth-{synth_cache_key()}-{seed}" + ("-gen" if gen else ""))
     marker = out / ".complete"
     if not marker.exists():
         generate = getattr(synth, "generate_benchmark", None)
         if generate is None:
             raise RuntimeError("nuplan_pidimt.synth.generate_benchmark is not available in this install")
-        print(f"nuplan: generating the synthetic benchmark (seed {seed}) into {out} ...", flush=True)
+        what = "generalisation split" if gen else "benchmark"
+        print(f"nuplan: generating the synthetic {what} (seed {seed}) into {out} ...", flush=True)
         t0 = time.perf_counter()
-        generate(str(out), seed)
+        if gen:
+            generate(str(out), seed, split_sizes={"gen": GEN_SPLIT_SIZE})
+        else:
+            generate(str(out), seed)
         marker.write_text(f"generated in {time.perf_counter() - t0:.1f} s\n")
     return out
+
+
+def embedded_split(overrides: Sequence[str]) -> str:
+    """The synthetic split the embedded default runs: ``val``, or ``X`` given ``scenario_filter=synth_X``."""
+    for o in overrides:
+        key, _, value = o.lstrip("+").partition("=")
+        if key == "scenario_filter" and value.startswith("synth_"):
+            return value[len("synth_"):]
+    return DEFAULT_SPLIT
 
 
 def _split_filter(root: Path, split: str) -> Tuple[List[str], Optional[str]]:
@@ -130,11 +150,15 @@ def embedded_default(overrides: List[str]) -> Tuple[List[str], Dict[str, str]]:
     configured."""
     if os.environ.get("NUPLAN_DATA_ROOT") or _has(overrides, "scenario_builder"):
         return overrides, {}
-    root = synthetic_benchmark(DEFAULT_SYNTH_SEED)
+    split = embedded_split(overrides)
+    if split not in EMBEDDED_SPLITS:
+        raise ValueError(f"nuplan: scenario_filter=synth_{split} is not a split of the embedded benchmark; "
+                         f"expected one of {['synth_' + s for s in EMBEDDED_SPLITS]}")
+    root = synthetic_benchmark(DEFAULT_SYNTH_SEED, split)
     env = {"NUPLAN_DATA_ROOT": str(root), "NUPLAN_MAPS_ROOT": str(root / "maps"), "NUPLAN_DATA_STORE": "local"}
     if not os.environ.get("NUPLAN_EXP_ROOT"):
         env["NUPLAN_EXP_ROOT"] = str(cache_root() / "exp")
-    extra, search_dir = _split_filter(root, DEFAULT_SPLIT)
+    extra, search_dir = _split_filter(root, split)
     out = list(extra)
     if search_dir is not None and not _has(overrides, "hydra.searchpath"):
         out.append("hydra.searchpath=[pkg://nuplan.planning.script.config.common,"
@@ -377,7 +401,11 @@ def main(argv: Optional[List[str]] = None) -> int:
         return 2
     env: Dict[str, str] = {}
     if name == "run_simulation":
-        overrides, env = embedded_default(overrides)
+        try:
+            overrides, env = embedded_default(overrides)
+        except ValueError as e:
+            print(str(e), file=sys.stderr)
+            return 2
     os.environ.update(env)
     simulating = name == "run_simulation" and not any(o in ("--help", "-h", "--cfg", "-c", "--info")
                                                       for o in overrides)
