@@ -16,7 +16,7 @@ import pytest
 import yaml
 
 from nuplan_pidimt.synth import map_model as mm
-from nuplan_pidimt.synth.benchmark import generate_benchmark
+from nuplan_pidimt.synth.benchmark import MANIFEST_NAME, generate_benchmark
 from nuplan_pidimt.synth.cli import main, parse_split_sizes
 from nuplan_pidimt.synth.maps import geometry as geo
 from nuplan_pidimt.synth.maps.build import MAPS_JSON_NAME, write_maps
@@ -55,10 +55,13 @@ TINY_BENCH_SEED1_SHA = "8e4df425b329c2fa17be2289a4c62f3bbe4831caa05deb7452b72f67
 
 
 def _digest(root: str) -> str:
+    """Over the benchmark's files; not the manifest of what was written (added after these digests were taken)."""
     h = hashlib.sha256()
     for d, _, names in sorted(os.walk(root)):
         for n in sorted(names):
             p = os.path.join(d, n)
+            if os.path.relpath(p, root) == MANIFEST_NAME:
+                continue
             h.update(os.path.relpath(p, root).encode())
             with open(p, "rb") as f:
                 h.update(f.read())

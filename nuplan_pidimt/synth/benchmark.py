@@ -9,6 +9,7 @@ Layout written under ``out_dir`` (point the devkit at it with ``NUPLAN_DATA_ROOT
     config/scenario_filter/synth_{train,val,test}.yaml                  (explicit scenario tokens + types + logs)
     config/scenario_builder/synth_{train,val,test}.yaml                 (NuPlanScenarioBuilder on that split)
     benchmark.json                                                       (what was generated, per split and type)
+    pidimt-synth-manifest.json                                           (every file / folder written, sha256)
 
 and, only when the ``gen`` split is asked for (``split_sizes={..., "gen": n}``)::
 
@@ -26,6 +27,15 @@ default families and no gen split the output is byte-identical to the generator 
 Each split is filled log by log (one seed per log, derived from the benchmark seed and the split name) until
 every one of the 14 challenge types has ``ceil(size / 14)`` scenarios or the log budget is spent; a log is
 written only if it contributes a scenario. Output is a pure function of the arguments: same seed, same bytes.
+
+The generator never deletes or overwrites a file it did not write. The manifest (:data:`MANIFEST_NAME`) lists
+every file it wrote (path and sha256) and every folder it created; it is written *before* each file is created
+(the entry without a hash until the file is complete), so an interrupted run's partial output is known too. A new
+run into ``out_dir`` removes the files of the manifest that still have their recorded bytes (and the folders it
+created, once empty) and writes afresh. Any other file in ``out_dir`` (empty folders do not count), a file changed
+since it was written, or a link is refused with :class:`OutputDirError` before anything is written, unless
+``force=True``: then such files are left as they are, and only when one sits where the generator has to write
+(or a link leads out of ``out_dir`` on the way there) it is refused all the same.
 """
 from __future__ import annotations
 
@@ -33,9 +43,10 @@ import hashlib
 import json
 import math
 import os
-import shutil
+import posixpath
+import re
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Sequence, Tuple
+from typing import Dict, Iterable, List, Optional, Pattern, Sequence, Set, Tuple
 
 from nuplan_pidimt.synth.logdb import make_token, write_log_db
 from nuplan_pidimt.synth.scenarios import LogConfig, simulate_log
@@ -49,6 +60,16 @@ DEFAULT_SPLIT_SIZES = {"train": 56, "val": 42, "test": 42}
 DATA_SUBDIR = os.path.join("nuplan-v1.1", "splits")
 MAX_FOCUS_MISSES = 6  # a type no focused log produced this often is given up for the split
 START_TIMESTAMP_US = 1_625_000_000_000_000  # [us] 2021-06-29, the era of the real nuPlan logs
+MANIFEST_NAME = "pidimt-synth-manifest.json"  # in out_dir: what this generator wrote there
+MANIFEST_FORMAT = "pidimt-synth-manifest"
+# what the writers leave beside a file they were killed writing (temporary file + rename; sqlite journals)
+_TEMP_SUFFIXES = (".tmp", ".tmp-journal", "-journal")
+FOREIGN_LIMIT = 20  # the scan for files not ours stops after this many (a real dataset may hold millions)
+
+
+class OutputDirError(Exception):
+    """``out_dir`` cannot be written safely: it holds files this generator did not write (or would have to
+    overwrite one), or it is not a writable folder. Raised before anything in it is changed."""
 
 
 @dataclass
@@ -91,9 +112,214 @@ def _build_gen_maps(seed: int, families: Sequence[str]):
     return maps
 
 
-def _write_maps(maps_dir: str, maps) -> None:
+def _map_files(maps_subdir: str, maps) -> List[str]:
+    """The files :func:`~nuplan_pidimt.synth.maps.build.write_maps` writes into ``<out>/<maps_subdir>``."""
+    from nuplan_pidimt.synth.map_model import LOCATIONS
+    from nuplan_pidimt.synth.maps.build import MAPS_JSON_NAME, STUB_VERSION
+    versions = {m.location: m.version for m in maps}
+    return [f"{maps_subdir}/{loc}/{versions.get(loc, STUB_VERSION)}/map.gpkg" for loc in LOCATIONS] + \
+        [f"{maps_subdir}/{MAPS_JSON_NAME}.json"]
+
+
+def _write_maps(out: "_OutputDir", maps_subdir: str, maps) -> None:
     from nuplan_pidimt.synth.maps.build import write_maps
-    write_maps(maps_dir, maps)
+    files = _map_files(maps_subdir, maps)
+    out.claim(files)
+    written = write_maps(out.path(maps_subdir), maps)
+    unclaimed = [p for p in written.values() if os.path.relpath(p, out.root).replace(os.sep, "/") not in files]
+    if unclaimed:  # a map writer out of step with _map_files: its files would be taken as foreign next time
+        raise RuntimeError(f"write_maps wrote files not in the manifest: {unclaimed}")
+    out.done(files)
+
+
+def _sha256(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _safe_rel(rel: object) -> bool:
+    return (isinstance(rel, str) and bool(rel) and not rel.startswith("/") and "\\" not in rel
+            and posixpath.normpath(rel) == rel and ".." not in rel.split("/"))
+
+
+def _show(paths: Sequence[str], limit: int = 5, at_least: bool = False) -> str:
+    more = f" and {'at least ' if at_least else ''}{len(paths) - limit} more" if len(paths) > limit else ""
+    return ", ".join(paths[:limit]) + more
+
+
+class _OutputDir:
+    """What this generator wrote under ``root``: ``files`` (relative POSIX path -> sha256, or None while it is
+    being written) and ``dirs`` (folders it created); kept on disk in the manifest, written ahead of each file."""
+
+    def __init__(self, root: str):
+        self.root = root
+        self.files: Dict[str, Optional[str]] = {}
+        self.dirs: Set[str] = set()
+        self.changed: List[str] = []  # listed in the manifest, but not (or no longer) the bytes written there
+        self.had_manifest = False
+
+    def path(self, rel: str) -> str:
+        return os.path.join(self.root, *rel.split("/"))
+
+    def _plain_inside(self, rel: str) -> bool:
+        """A regular file (no link) reached without following any link."""
+        p = self.path(rel)
+        return (not os.path.islink(p) and os.path.isfile(p)
+                and os.path.realpath(p) == os.path.join(os.path.realpath(self.root), *rel.split("/")))
+
+    def _read_manifest(self, rel: str) -> Tuple[Dict[str, Optional[str]], List[str]]:
+        p = self.path(rel)
+        try:
+            if os.path.islink(p) or not os.path.isfile(p):
+                raise ValueError("not a regular file")
+            with open(p) as f:
+                data = json.load(f)
+            files, dirs = data["files"], data["dirs"]
+            if data.get("format") != MANIFEST_FORMAT or not isinstance(files, dict) or not isinstance(dirs, list):
+                raise ValueError("not a manifest")
+            if not all(_safe_rel(k) and (v is None or isinstance(v, str)) for k, v in files.items()) or \
+                    not all(_safe_rel(d) for d in dirs):
+                raise ValueError("bad entries")
+        except (OSError, ValueError, KeyError, TypeError) as err:
+            raise OutputDirError(f"{p} is not a manifest written by pidimt synth ({err}); refusing to overwrite "
+                                 "it: move it away or choose another output folder") from None
+        return files, dirs
+
+    def load(self) -> None:
+        """Read the manifest (and a newer temporary one a killed run left) and check its files are still ours."""
+        if os.path.lexists(self.root) and not os.path.isdir(self.root):
+            raise OutputDirError(f"{self.root} exists and is not a folder")
+        if not os.path.isdir(self.root):
+            return
+        for rel in (MANIFEST_NAME, MANIFEST_NAME + ".tmp"):
+            if not os.path.lexists(self.path(rel)):
+                continue
+            self.had_manifest = True
+            files, dirs = self._read_manifest(rel)
+            for k, v in files.items():  # union; an entry still being written in either is taken as such
+                self.files[k] = None if (k in self.files and self.files[k] != v) else v
+            self.dirs.update(dirs)
+        for rel in sorted(self.files):
+            sha = self.files[rel]
+            if sha is None:  # being written when the run stopped: the writers' temporaries are ours too
+                for suffix in _TEMP_SUFFIXES:
+                    if self._plain_inside(rel + suffix):
+                        self.files[rel + suffix] = None
+            if not os.path.lexists(self.path(rel)):
+                del self.files[rel]
+            elif not self._plain_inside(rel) or (sha is not None and _sha256(self.path(rel)) != sha):
+                del self.files[rel]
+                self.changed.append(rel)
+        self.dirs = {d for d in self.dirs if os.path.isdir(self.path(d)) and not os.path.islink(self.path(d))}
+
+    def foreign(self, limit: int = FOREIGN_LIMIT) -> List[str]:
+        """Up to ``limit`` files (and links) under ``root`` this generator did not write, or changed since."""
+        out: List[str] = []
+        if not os.path.isdir(self.root):
+            return out
+        for d, dirnames, filenames in os.walk(self.root):
+            dirnames.sort()
+            rel_d = os.path.relpath(d, self.root).replace(os.sep, "/")
+            rel_d = "" if rel_d == "." else rel_d + "/"
+            for name in sorted(filenames) + [n for n in dirnames if os.path.islink(os.path.join(d, n))]:
+                rel = rel_d + name
+                if rel in self.files or rel in (MANIFEST_NAME, MANIFEST_NAME + ".tmp"):
+                    continue
+                out.append(rel)
+                if len(out) >= limit:
+                    return out
+        return out
+
+    def conflicts(self, files: Iterable[str], dirs: Iterable[str],
+                  patterns: Iterable[Tuple[str, Pattern]]) -> List[str]:
+        """Paths not ours that writing ``files`` / creating ``dirs`` would overwrite or follow (files named like
+        ``patterns`` ``(folder, regex)`` count as written)."""
+        bad: Set[str] = set()
+        need_dirs: Set[str] = set()
+        for rel in files:
+            for suffix in ("",) + _TEMP_SUFFIXES:
+                if os.path.lexists(self.path(rel + suffix)) and rel + suffix not in self.files:
+                    bad.add(rel + suffix)
+            need_dirs.add(posixpath.dirname(rel))
+        for rel in list(need_dirs) + list(dirs):
+            parts = [p for p in rel.split("/") if p]
+            for i in range(len(parts)):
+                sub = "/".join(parts[:i + 1])
+                p = self.path(sub)
+                if os.path.lexists(p) and (os.path.islink(p) or not os.path.isdir(p)):
+                    bad.add(sub)
+                    break
+        for folder, regex in patterns:
+            p = self.path(folder)
+            if os.path.isdir(p) and not os.path.islink(p) and folder not in bad:
+                bad.update(f"{folder}/{n}" for n in os.listdir(p)
+                           if regex.fullmatch(n) and f"{folder}/{n}" not in self.files)
+        return sorted(bad)
+
+    def flush(self, complete: bool = False) -> None:
+        """Write the manifest (temporary file + rename)."""
+        data = {"format": MANIFEST_FORMAT, "version": 1, "complete": bool(complete),
+                "generator": "nuplan_pidimt.synth (pidimt synth)", "dirs": sorted(self.dirs),
+                "files": {k: self.files[k] for k in sorted(self.files)}}
+        tmp = self.path(MANIFEST_NAME + ".tmp")
+        with open(tmp, "w") as f:
+            json.dump(data, f, indent=1, sort_keys=True)
+            f.write("\n")
+        os.replace(tmp, self.path(MANIFEST_NAME))
+
+    def remove_own(self, keep_under: Optional[str] = None) -> None:
+        """Delete the files this generator wrote (but those under folder ``keep_under``), then the folders it
+        created that are empty now."""
+        for rel in sorted(self.files):
+            if keep_under is not None and rel.startswith(keep_under + "/"):
+                continue
+            if os.path.lexists(self.path(rel)):
+                os.remove(self.path(rel))
+            del self.files[rel]
+        for rel in sorted(self.dirs, key=lambda d: (-d.count("/"), d)):
+            try:
+                os.rmdir(self.path(rel))
+            except OSError:
+                continue  # not empty: holds files kept above, or another program's
+            self.dirs.discard(rel)
+        self.flush()
+
+    def claim(self, files: Iterable[str] = (), dirs: Iterable[str] = ()) -> None:
+        """Record ``files`` (to be written) and the folders they need, write the manifest, create the folders.
+
+        :raises OutputDirError: when a file is there already (not ours) or a folder on the way is not one.
+        """
+        new_dirs: List[str] = []
+        files = list(files)
+        for rel in [posixpath.dirname(f) for f in files] + list(dirs):
+            parts = [p for p in rel.split("/") if p]
+            for i in range(len(parts)):
+                sub = "/".join(parts[:i + 1])
+                p = self.path(sub)
+                if os.path.lexists(p):
+                    if os.path.islink(p) or not os.path.isdir(p):
+                        raise OutputDirError(f"{p} is not a folder pidimt synth made (refusing to write into it)")
+                elif sub not in new_dirs:
+                    new_dirs.append(sub)
+        for rel in files:
+            if rel not in self.files and os.path.lexists(self.path(rel)):
+                raise OutputDirError(f"{self.path(rel)} exists and pidimt synth did not write it (refusing to "
+                                     "overwrite it)")
+        self.dirs.update(new_dirs)
+        for rel in files:
+            self.files.setdefault(rel, None)
+        self.flush()
+        for sub in new_dirs:
+            os.makedirs(self.path(sub), exist_ok=True)
+
+    def done(self, files: Iterable[str]) -> None:
+        """``files`` are complete: record their sha256."""
+        for rel in files:
+            self.files[rel] = _sha256(self.path(rel))
+        self.flush()
 
 
 def _yaml_list(items: Sequence[str], indent: str = "  ") -> str:
@@ -170,10 +396,11 @@ def _simulate_and_write(job: Tuple[int, str, int, int, Optional[str], str, LogCo
     return log_name, tags
 
 
-def _fill_split(split: str, size: Optional[int], num_logs: Optional[int], seed: int, maps, out_split_dir: str,
-                log_config: LogConfig, max_logs: int, log_offset: int, pool, map_base: int = 0) -> SplitResult:
-    """Simulate logs for one split and keep those that contribute scenarios (on ``maps``, which are the workers'
-    maps ``map_base ..``)."""
+def _fill_split(split: str, size: Optional[int], num_logs: Optional[int], seed: int, maps, out: "_OutputDir",
+                split_rel: str, log_config: LogConfig, max_logs: int, log_offset: int, pool,
+                map_base: int = 0) -> SplitResult:
+    """Simulate logs for one split into ``<out>/<split_rel>`` and keep those that contribute scenarios (on
+    ``maps``, which are the workers' maps ``map_base ..``)."""
     res = SplitResult(split)
     quota = None if size is None else int(math.ceil(size / len(CHALLENGE_TYPES)))
     counts = {t: 0 for t in CHALLENGE_TYPES}
@@ -198,9 +425,11 @@ def _fill_split(split: str, size: Optional[int], num_logs: Optional[int], seed: 
             focus = open_types[k % len(open_types)] if open_types else None
             jobs.append((map_base + (li + log_offset) % len(maps), log_name, derive_seed(seed, split, li),
                          START_TIMESTAMP_US + (log_offset + li) * 3_600_000_000, focus,
-                         os.path.join(out_split_dir, log_name + ".db.part"), log_config))
+                         out.path(f"{split_rel}/{log_name}.db.part"), log_config))
+        out.claim([f"{split_rel}/{j[1]}{ext}" for j in jobs for ext in (".db.part", ".db")])
         outputs = list(pool.map(_simulate_and_write, jobs)) if pool is not None else \
             [_simulate_and_write(j) for j in jobs]
+        kept = []
         for job, (log_name, tags) in zip(jobs, outputs):
             focus, part = job[4], job[5]
             res.logs_simulated += 1
@@ -217,66 +446,108 @@ def _fill_split(split: str, size: Optional[int], num_logs: Optional[int], seed: 
                 counts[tag.type] += 1
                 per_log_type[tag.type] = per_log_type.get(tag.type, 0) + 1
                 chosen.append(tag)
+            del out.files[f"{split_rel}/{log_name}.db.part"]
             if not chosen:
                 os.remove(part)
+                del out.files[f"{split_rel}/{log_name}.db"]
                 continue
-            os.replace(part, os.path.join(out_split_dir, log_name + ".db"))
+            os.replace(part, out.path(f"{split_rel}/{log_name}.db"))
+            kept.append(f"{split_rel}/{log_name}.db")
             res.logs.append(log_name)
             for tag in chosen:
                 res.scenarios.append((log_name, make_token(log_name, "lidar_pc", tag.frame).hex(), tag.type))
+        out.done(kept)
     return res
 
 
-def generate_benchmark(out_dir: str, seed: int = 0, split_sizes: Optional[Dict[str, int]] = None,
-                       logs: Optional[int] = None, log_config: Optional[LogConfig] = None,
-                       max_logs_per_split: int = 400, write_map_files: bool = True,
-                       workers: Optional[int] = None, families: Optional[Sequence[str]] = None,
-                       gen_families: Optional[Sequence[str]] = None) -> Dict[str, SplitResult]:
-    """Write the whole benchmark into ``out_dir`` (its ``nuplan-v1.1`` and ``config`` folders are replaced).
+def splits_to_write(split_sizes: Optional[Dict[str, int]] = None) -> List[str]:
+    """The splits a benchmark of ``split_sizes`` writes (those of size > 0, in :data:`ALL_SPLITS` order).
 
-    :param split_sizes: scenarios per split (default :data:`DEFAULT_SPLIT_SIZES`); a split of size 0 is skipped.
-        ``"gen"`` (:data:`GEN_SPLIT`) is only written when given here.
-    :param families: world families of the train / val / test towns (default ``("grid",)``: the original towns);
-        held-out families are refused.
-    :param gen_families: held-out world families of the gen towns (default: all of them).
-    :param logs: if given, simulate exactly this many logs per split and keep every tagged scenario instead.
-    :param max_logs_per_split: log budget when filling ``split_sizes``.
-    :param workers: processes simulating logs (default: up to 2 of the CPUs); the output does not depend on it.
-    :return: split name -> :class:`SplitResult`.
-    :raises ValueError: on an unknown split name or a negative size.
+    :raises ValueError: on an unknown split name, a negative size, or when no split is left to write.
     """
-    from nuplan_pidimt.synth.maps.families import DEFAULT_FAMILIES, GEN_FAMILIES, check_families
     sizes = dict(DEFAULT_SPLIT_SIZES if split_sizes is None else split_sizes)
     for name, size in sizes.items():
         if name not in ALL_SPLITS:
             raise ValueError(f"unknown split {name!r}; expected some of {ALL_SPLITS}")
         if int(size) < 0:
             raise ValueError(f"split size must be >= 0, got {name}={size}")
+    out = [s for s in ALL_SPLITS if int(sizes.get(s, 0)) > 0]
+    if not out:
+        raise ValueError("nothing to write: every split has size 0 (give at least one split a size > 0, e.g. "
+                         "train=56,val=42,test=42)")
+    return out
+
+
+def generate_benchmark(out_dir: str, seed: int = 0, split_sizes: Optional[Dict[str, int]] = None,
+                       logs: Optional[int] = None, log_config: Optional[LogConfig] = None,
+                       max_logs_per_split: int = 400, write_map_files: bool = True,
+                       workers: Optional[int] = None, families: Optional[Sequence[str]] = None,
+                       gen_families: Optional[Sequence[str]] = None, force: bool = False) -> Dict[str, SplitResult]:
+    """Write the whole benchmark into ``out_dir``, replacing what an earlier run wrote there (see the module
+    docstring: files this generator did not write are never deleted or overwritten).
+
+    :param split_sizes: scenarios per split (default :data:`DEFAULT_SPLIT_SIZES`); a split of size 0 is skipped
+        (with ``logs`` too). ``"gen"`` (:data:`GEN_SPLIT`) is only written when given here.
+    :param families: world families of the train / val / test towns (default ``("grid",)``: the original towns);
+        held-out families are refused.
+    :param gen_families: held-out world families of the gen towns (default: all of them).
+    :param logs: if given, simulate exactly this many logs per split and keep every tagged scenario instead.
+    :param max_logs_per_split: log budget when filling ``split_sizes``.
+    :param workers: processes simulating logs (default: up to 2 of the CPUs); the output does not depend on it.
+    :param force: write although ``out_dir`` holds files this generator did not write (they are left alone).
+    :return: split name -> :class:`SplitResult`.
+    :raises ValueError: on an unknown split name, a negative size or seed, or when no split has a size > 0.
+    :raises OutputDirError: before anything is written, when ``out_dir`` holds files this generator did not write
+        (unless ``force``), when it would have to overwrite one (even with ``force``), or is not writable.
+    """
+    from nuplan_pidimt.synth.maps.families import DEFAULT_FAMILIES, GEN_FAMILIES, check_families
+    sizes = dict(DEFAULT_SPLIT_SIZES if split_sizes is None else split_sizes)
+    to_write = splits_to_write(sizes)
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     if logs is not None and logs < 1:
         raise ValueError(f"logs must be >= 1, got {logs}")
     fams = check_families(DEFAULT_FAMILIES if families is None else families, held_out=False)
     gen_fams = check_families(GEN_FAMILIES if gen_families is None else gen_families, held_out=True)
-    with_gen = GEN_SPLIT in sizes and (logs is not None or int(sizes[GEN_SPLIT]) > 0)
+    with_gen = GEN_SPLIT in to_write
     cfg = log_config or LogConfig()
+
+    out = _OutputDir(out_dir)
+    out.load()
+    if not force:
+        foreign = out.foreign(FOREIGN_LIMIT)
+        if foreign:
+            raise OutputDirError(_foreign_message(out, foreign))
     maps = _build_maps(seed, fams)
     gen_maps = _build_gen_maps(seed, gen_fams) if with_gen else []
-    os.makedirs(out_dir, exist_ok=True)
+    planned = [f"config/{sub}/synth_{split}.yaml" for split in to_write
+               for sub in ("scenario_filter", "scenario_builder")] + ["benchmark.json"]
     if write_map_files:
-        _write_maps(os.path.join(out_dir, "maps"), maps)
-    gen_maps_dir = os.path.join(out_dir, GEN_MAPS_SUBDIR)
-    if os.path.isdir(gen_maps_dir):
-        shutil.rmtree(gen_maps_dir)  # stale towns of an earlier gen split
+        planned += _map_files("maps", maps)
     if with_gen and write_map_files:
-        _write_maps(gen_maps_dir, gen_maps)
-    data_dir = os.path.join(out_dir, "nuplan-v1.1")
-    if os.path.isdir(os.path.join(data_dir, "splits")):
-        shutil.rmtree(os.path.join(data_dir, "splits"))
-    os.makedirs(os.path.join(data_dir, "sensor_blobs"), exist_ok=True)
-    for sub in ("scenario_filter", "scenario_builder"):
-        os.makedirs(os.path.join(out_dir, "config", sub), exist_ok=True)
-        stale = os.path.join(out_dir, "config", sub, f"synth_{GEN_SPLIT}.yaml")
-        if os.path.isfile(stale):
-            os.remove(stale)
+        planned += _map_files(GEN_MAPS_SUBDIR, gen_maps)
+    split_dirs = [f"{DATA_SUBDIR.replace(os.sep, '/')}/{split}" for split in to_write]
+    conflicts = out.conflicts(
+        planned, split_dirs + ["nuplan-v1.1/sensor_blobs", "config/scenario_filter", "config/scenario_builder"],
+        [(d, re.compile(rf"synth_{split}_s{seed}_\d{{4,}}\.db(\.part)?(\.tmp)?(-journal)?"))
+         for d, split in zip(split_dirs, to_write)])
+    if conflicts:
+        raise OutputDirError(f"refusing to write into {out_dir}: it would overwrite (or write through) "
+                             f"{_show(conflicts)}, which pidimt synth did not write (not listed in its "
+                             f"{MANIFEST_NAME}, or changed since). Move them away or choose another output "
+                             "folder (--force never overwrites such files).")
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+        out.flush()  # also shows that the folder is writable, before anything is removed
+    except OSError as err:
+        raise OutputDirError(f"cannot write to {out_dir}: {err.strerror or err}") from None
+    out.remove_own(keep_under=None if write_map_files else "maps")  # the earlier run's files, and nothing else
+
+    if write_map_files:
+        _write_maps(out, "maps", maps)
+    if with_gen and write_map_files:
+        _write_maps(out, GEN_MAPS_SUBDIR, gen_maps)
+    out.claim(dirs=["nuplan-v1.1/sensor_blobs", "config/scenario_filter", "config/scenario_builder"])
     results: Dict[str, SplitResult] = {}
     all_maps = list(maps) + list(gen_maps)
     n_workers = min(2, os.cpu_count() or 1) if workers is None else int(workers)
@@ -289,7 +560,7 @@ def generate_benchmark(out_dir: str, seed: int = 0, split_sizes: Optional[Dict[s
     else:
         _init_worker(all_maps)
     try:
-        _run_splits(out_dir, sizes, logs, seed, maps, cfg, max_logs_per_split, pool, results, gen_maps)
+        _run_splits(out, to_write, sizes, logs, seed, maps, cfg, max_logs_per_split, pool, results, gen_maps)
     finally:
         if pool is not None:
             pool.shutdown()
@@ -299,8 +570,22 @@ def generate_benchmark(out_dir: str, seed: int = 0, split_sizes: Optional[Dict[s
         if with_gen:
             families_info["gen_families"] = list(gen_fams)
             families_info["maps"]["gen"] = {m.location: _family_of(m, gen_fams) for m in gen_maps}
-    _write_summary(out_dir, seed, results, families_info)
+    _write_summary(out, seed, results, families_info)
+    out.flush(complete=True)
     return results
+
+
+def _foreign_message(out: _OutputDir, foreign: List[str]) -> str:
+    changed = [f for f in foreign if f in out.changed]
+    msg = (f"refusing to write into {out.root}: it holds files pidimt synth did not write"
+           f"{' (or changed since)' if changed else ''}: {_show(foreign, at_least=len(foreign) >= FOREIGN_LIMIT)}"
+           ". It never deletes or overwrites "
+           "those. Choose a new or empty output folder, or pass --force "
+           "(force=True) to write beside them: then only pidimt synth's own earlier files are replaced.")
+    if not out.had_manifest and "benchmark.json" in foreign:
+        msg += (f" (If this is the output of an older pidimt synth, which wrote no {MANIFEST_NAME}, delete it "
+                "yourself.)")
+    return msg
 
 
 def _family_of(m, families: Sequence[str]) -> str:
@@ -308,25 +593,27 @@ def _family_of(m, families: Sequence[str]) -> str:
     return families[LOCATIONS.index(m.location) % len(families)]
 
 
-def _run_splits(out_dir, sizes, logs, seed, maps, cfg, max_logs_per_split, pool, results, gen_maps=()) -> None:
+def _run_splits(out: _OutputDir, to_write, sizes, logs, seed, maps, cfg, max_logs_per_split, pool, results,
+                gen_maps=()) -> None:
     offset = 0
-    for split in ALL_SPLITS:
-        if split not in sizes or (logs is None and int(sizes[split]) == 0):
-            continue
-        split_dir = os.path.join(out_dir, DATA_SUBDIR, split)
-        os.makedirs(split_dir, exist_ok=True)
+    for split in to_write:
+        split_rel = f"{DATA_SUBDIR.replace(os.sep, '/')}/{split}"
+        out.claim(dirs=[split_rel])
         split_maps, base = (gen_maps, len(maps)) if split == GEN_SPLIT else (maps, 0)
-        res = _fill_split(split, None if logs is not None else int(sizes[split]), logs, seed, split_maps, split_dir,
-                          cfg, max_logs_per_split, offset, pool, map_base=base)
+        res = _fill_split(split, None if logs is not None else int(sizes[split]), logs, seed, split_maps, out,
+                          split_rel, cfg, max_logs_per_split, offset, pool, map_base=base)
         offset += res.logs_simulated
         results[split] = res
-        with open(os.path.join(out_dir, "config", "scenario_filter", f"synth_{split}.yaml"), "w") as f:
+        files = [f"config/scenario_filter/synth_{split}.yaml", f"config/scenario_builder/synth_{split}.yaml"]
+        out.claim(files)
+        with open(out.path(files[0]), "w") as f:
             f.write(scenario_filter_yaml(res, CHALLENGE_TYPES))
-        with open(os.path.join(out_dir, "config", "scenario_builder", f"synth_{split}.yaml"), "w") as f:
+        with open(out.path(files[1]), "w") as f:
             f.write(scenario_builder_yaml(split))
+        out.done(files)
 
 
-def _write_summary(out_dir: str, seed: int, results: Dict[str, SplitResult],
+def _write_summary(out: _OutputDir, seed: int, results: Dict[str, SplitResult],
                    families_info: Optional[Dict[str, object]] = None) -> None:
     summary: Dict[str, object] = {
         "seed": seed,
@@ -337,6 +624,8 @@ def _write_summary(out_dir: str, seed: int, results: Dict[str, SplitResult],
     }
     if families_info:  # absent for the default benchmark (its bytes stay as they were)
         summary.update(families_info)
-    with open(os.path.join(out_dir, "benchmark.json"), "w") as f:
+    out.claim(["benchmark.json"])
+    with open(out.path("benchmark.json"), "w") as f:
         json.dump(summary, f, indent=1, sort_keys=True)
         f.write("\n")
+    out.done(["benchmark.json"])

@@ -12,6 +12,13 @@ Example::
         planner=idm_planner worker=sequential \\
         'hydra.searchpath=[file:///data/synth/config,pkg://nuplan.planning.script.config.common,pkg://nuplan.planning.script.experiments]' \\
         scenario_builder=synth_val scenario_filter=synth_val
+
+OUT is never emptied: ``pidimt synth`` deletes and overwrites only the files it wrote itself, which it lists (with
+their sha256) in ``OUT/pidimt-synth-manifest.json``. A rerun into its own earlier output replaces that output (same
+seed, same bytes); a folder holding anything else is refused (exit 2) unless ``--force``, and even then no file it
+did not write is touched (one in the way of its output is refused). Exit codes: 0 done, 1 the work failed (an
+error while writing, or a split that got no scenario), 2 bad arguments or an output folder it may not write into,
+130 interrupted (rerun the same command: the partial output is its own and is replaced).
 """
 from __future__ import annotations
 
@@ -20,7 +27,8 @@ import sys
 import time
 from typing import Dict, List, Optional
 
-from nuplan_pidimt.synth.benchmark import ALL_SPLITS, DEFAULT_SPLIT_SIZES, GEN_SPLIT, generate_benchmark
+from nuplan_pidimt.synth.benchmark import (ALL_SPLITS, DEFAULT_SPLIT_SIZES, GEN_SPLIT, MANIFEST_NAME, OutputDirError,
+                                           generate_benchmark, splits_to_write)
 from nuplan_pidimt.synth.maps.families import DEFAULT_FAMILIES, FAMILIES, GEN_FAMILIES, check_families
 
 
@@ -67,8 +75,14 @@ def main(argv: Optional[List[str]] = None) -> int:
                              f"k-th, cyclically; default {','.join(DEFAULT_FAMILIES)}). Families: {families_help}")
     parser.add_argument("--gen-families", default=",".join(GEN_FAMILIES),
                         help=f"held-out families of the gen towns (default {','.join(GEN_FAMILIES)})")
+    parser.add_argument("--force", action="store_true",
+                        help="write although OUT holds files pidimt synth did not write: they are left as they "
+                             "are (one where pidimt synth has to write is refused all the same); only its own "
+                             f"earlier output (listed in OUT/{MANIFEST_NAME}) is replaced")
     args = parser.parse_args(argv)
     try:
+        if args.seed < 0:
+            raise ValueError(f"--seed must be >= 0, got {args.seed}")
         sizes = parse_split_sizes(args.split_sizes) if args.split_sizes else None
         if args.logs is not None and args.logs < 1:
             raise ValueError(f"--logs must be >= 1, got {args.logs}")
@@ -80,18 +94,40 @@ def main(argv: Optional[List[str]] = None) -> int:
         families = check_families([f.strip() for f in args.families.split(",") if f.strip()], held_out=False)
         gen_families = check_families([f.strip() for f in args.gen_families.split(",") if f.strip()],
                                       held_out=True)
+        try:
+            splits_to_write(sizes)
+        except ValueError as err:
+            raise ValueError(f"--split-sizes: {err}") from None
     except ValueError as err:
         print(f"pidimt synth: {err}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    results = generate_benchmark(args.out, seed=args.seed, split_sizes=sizes, logs=args.logs, families=families,
-                                 gen_families=gen_families)
+    try:
+        results = generate_benchmark(args.out, seed=args.seed, split_sizes=sizes, logs=args.logs,
+                                     families=families, gen_families=gen_families, force=args.force)
+    except OutputDirError as err:
+        print(f"pidimt synth: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:
+        print(f"pidimt synth: failed writing {args.out}: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print(f"pidimt synth: interrupted; {args.out} holds a partial output (rerun the same command to replace "
+              "it)", file=sys.stderr)
+        return 130
     dt = time.perf_counter() - t0
+    empty = []
     for name, res in results.items():
         counts = res.counts()
         covered = sum(1 for c in counts.values() if c > 0)
         print(f"{name}: {len(res.scenarios)} scenarios from {len(res.logs)} logs "
               f"({res.logs_simulated} simulated), {covered}/{len(counts)} types")
+        if not res.scenarios:
+            empty.append(name)
+    if empty:
+        print(f"pidimt synth: failed: no scenario in split {', '.join(empty)} (its scenario filter selects "
+              "nothing); simulate more logs (--logs) or ask for other sizes", file=sys.stderr)
+        return 1
     print(f"wrote {args.out} in {dt:.1f} s")
     return 0
 
