@@ -170,18 +170,18 @@ def test_checkpoint_path_resolution(tmp_path, monkeypatch) -> None:
 
     shipped = tmp_path / "pkg" / "checkpoints"
     shipped.mkdir(parents=True)
-    for name in ("pidimt_small_synth.pt", "pidimt_small_synth_stage2.pt"):
+    for name in ("pidimt_small_route_synth.pt", "pidimt_small_synth.pt", "pidimt_small_synth_stage2.pt"):
         (shipped / name).write_bytes(b"x")
     monkeypatch.setattr(planner_mod, "shipped_checkpoint_dirs", lambda: [shipped, tmp_path / "root" / "checkpoints"])
     monkeypatch.chdir(tmp_path)
     resolve = planner_mod.resolve_checkpoint_path
-    assert resolve(None) == shipped / "pidimt_small_synth.pt"
+    assert resolve(None) == shipped / "pidimt_small_route_synth.pt"
     assert resolve("pidimt_small_synth_stage2.pt") == shipped / "pidimt_small_synth_stage2.pt"
     assert resolve("sub/pidimt_small_synth_stage2.pt") == Path("sub/pidimt_small_synth_stage2.pt")
     assert resolve("unknown.pt") == Path("unknown.pt")
     (tmp_path / "local.pt").write_bytes(b"x")
     assert resolve("local.pt") == Path("local.pt")  # a file in the working directory wins
-    (shipped / "pidimt_small_synth.pt").unlink()
+    (shipped / "pidimt_small_route_synth.pt").unlink()
     (shipped / "other.pt").write_bytes(b"x")
     with pytest.raises(FileNotFoundError, match="several checkpoints"):
         resolve(None)

@@ -57,7 +57,7 @@ MODES = ("model", "refine_only")
 DEVICE_PATTERN = re.compile(r"auto|cpu|cuda|cuda:[0-9]+")
 NON_FINITE_EGO = "non-finite ego state"  # fallback reason of an ego pose with NaN / inf
 CHECKPOINT_DIRS = ("checkpoints",)  # searched package-relative, then at the repository root
-DEFAULT_CHECKPOINT_NAMES = ("pidimt.pt", "default.pt", "pidimt_small_synth.pt")  # first present wins
+DEFAULT_CHECKPOINT_NAMES = ("pidimt_small_route_synth.pt",)  # the default shipped checkpoint (checkpoints/README.md)
 
 
 class PlannerFallback(Exception):
