@@ -13,7 +13,7 @@
     ``--agents N`` makes the scene a crowd: ``N`` neighbour agents (the preset's ``num_neighbors`` replaced by
     ``N``), every one of them valid, scattered around the ego as :func:`~nuplan_pidimt.schema.random_batch`
     places them (tens of metres); ``agents`` in the line is the number of valid neighbours. Compare
-    ``--collision --agents 30`` with ``--collision --agents 300`` in the same session to see how the collision
+    ``--collision --agents 30`` with ``--collision --agents 300`` in the same process to see how the collision
     constraint scales with crowds.
 
     ``median_ms`` / ``p90_ms`` are wall-clock; ``cpu_median_ms`` is the process CPU time of a call summed over
