@@ -67,9 +67,8 @@ def _clean(xy: np.ndarray) -> np.ndarray:
     return xy[keep]
 
 
-def _lane_cost(lane: MapLane, pose: Tuple[float, float, float]) -> Tuple[float, float]:
-    """(distance [m] of the ego to the lane's centreline, heading error [rad] there)."""
-    pts = _clean(lane.centerline)
+def _lane_cost(pts: np.ndarray, pose: Tuple[float, float, float]) -> Tuple[float, float]:
+    """(distance [m] of the ego to a cleaned centreline ``pts``, heading error [rad] there)."""
     if pts.shape[0] < 2:
         return float("inf"), float("inf")
     a, b = pts[:-1], pts[1:]
@@ -91,11 +90,11 @@ def _joins(prev_xy: np.ndarray, next_xy: np.ndarray) -> Optional[float]:
     return gap if turn < _JOIN_HEADING_RAD else None
 
 
-def _forward_chain(start: MapLane, lanes: Sequence[MapLane], route_index: Dict[str, int], length_m: float
-                   ) -> Tuple[List[np.ndarray], int]:
+def _forward_chain(start: MapLane, lanes: Sequence[MapLane], lines: Dict[int, np.ndarray],
+                   route_index: Dict[str, int], length_m: float) -> Tuple[List[np.ndarray], int]:
     """Centrelines of the route lanes chained from ``start`` (at most ``length_m`` beyond its start), and the
-    route index of the last one."""
-    cur = _clean(start.centerline)
+    route index of the last one. ``lines`` maps ``id(lane)`` to its cleaned centreline."""
+    cur = lines[id(start)]
     parts, idx, total = [cur], route_index[start.roadblock_id], 0.0
     used = {start.lane_id}
     while total < length_m:
@@ -103,7 +102,7 @@ def _forward_chain(start: MapLane, lanes: Sequence[MapLane], route_index: Dict[s
         for lane in lanes:
             if lane.lane_id in used or route_index[lane.roadblock_id] <= idx:
                 continue
-            xy = _clean(lane.centerline)
+            xy = lines[id(lane)]
             if xy.shape[0] < 2:
                 continue
             gap = _joins(cur, xy)
@@ -113,13 +112,14 @@ def _forward_chain(start: MapLane, lanes: Sequence[MapLane], route_index: Dict[s
             break
         idx, lane = best[0], best[2]
         used.add(lane.lane_id)
-        cur = _clean(lane.centerline)
+        cur = lines[id(lane)]
         total += float(np.sum(np.linalg.norm(np.diff(cur, axis=0), axis=1)))
         parts.append(cur)
     return parts, idx
 
 
-def _backward_chain(first: np.ndarray, lanes: Sequence[MapLane], length_m: float) -> List[np.ndarray]:
+def _backward_chain(first: np.ndarray, lanes: Sequence[MapLane], lines: Dict[int, np.ndarray], length_m: float
+                    ) -> List[np.ndarray]:
     """Centrelines of lanes ending where ``first`` starts, newest last, for about ``length_m``."""
     parts: List[np.ndarray] = []
     cur, total, used = first, 0.0, set()
@@ -128,7 +128,7 @@ def _backward_chain(first: np.ndarray, lanes: Sequence[MapLane], length_m: float
         for lane in lanes:
             if lane.lane_id in used:
                 continue
-            xy = _clean(lane.centerline)
+            xy = lines[id(lane)]
             if xy.shape[0] < 2:
                 continue
             gap = _joins(xy, cur)
@@ -152,14 +152,15 @@ def reference_line(raw: RawScene, cfg: RouteFrameConfig = RouteFrameConfig()) ->
     route_index: Dict[str, int] = {}
     for i, rb in enumerate(raw.route_roadblock_ids):
         route_index.setdefault(rb, i)
-    on_route = [ln for ln in raw.lanes if ln.roadblock_id in route_index and _clean(ln.centerline).shape[0] >= 2]
+    lines = {id(ln): _clean(ln.centerline) for ln in raw.lanes}  # each lane cleaned once per call
+    on_route = [ln for ln in raw.lanes if ln.roadblock_id in route_index and lines[id(ln)].shape[0] >= 2]
     heading_vec = np.array([np.cos(pose[2]), np.sin(pose[2])])
     here = np.array(pose[:2])
     parts: List[np.ndarray] = []
     if on_route:
         costs = []
         for lane in on_route:
-            dist, err = _lane_cost(lane, pose)
+            dist, err = _lane_cost(lines[id(lane)], pose)
             costs.append(dist + _HEADING_WEIGHT_M_PER_RAD * err if dist <= _START_RADIUS_M else np.inf)
         best = int(np.argmin(costs))
         if np.isfinite(costs[best]):
@@ -170,12 +171,12 @@ def reference_line(raw: RawScene, cfg: RouteFrameConfig = RouteFrameConfig()) ->
             for i in starts:
                 if not np.isfinite(costs[i]):
                     continue
-                chain, last = _forward_chain(on_route[i], on_route, route_index, cfg.forward_m + cfg.back_m)
+                chain, last = _forward_chain(on_route[i], on_route, lines, route_index, cfg.forward_m + cfg.back_m)
                 key = (-last, costs[i])
                 if chosen is None or key < chosen[0]:
                     chosen = (key, chain)
             assert chosen is not None
-            parts = _backward_chain(chosen[1][0], raw.lanes, cfg.back_m) + chosen[1]
+            parts = _backward_chain(chosen[1][0], raw.lanes, lines, cfg.back_m) + chosen[1]
     if parts:
         xy = _clean(np.concatenate(parts))
     else:
@@ -185,7 +186,8 @@ def reference_line(raw: RawScene, cfg: RouteFrameConfig = RouteFrameConfig()) ->
     # 4. straight extensions: behind the ego's projection by back_m, ahead by forward_m
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
     s_ego = float(_project(xy, s, here[None])[0][0])
-    h0, h1 = _headings(xy)[0], _headings(xy)[-1]
+    headings = _headings(xy)
+    h0, h1 = headings[0], headings[-1]
     behind = s_ego - cfg.back_m
     ahead = s_ego + cfg.forward_m - s[-1]
     if behind < 0:
