@@ -310,6 +310,34 @@ class SpeedSmoothingConfig:
 
 
 @dataclass(frozen=True)
+class CarriagewayConfig:
+    """Lateral projection of the final ego plan onto the route's carriageway
+    (:mod:`nuplan_pidimt.physics.carriageway`).
+
+    A run-time option like :class:`SpeedSmoothingConfig`: at every station of the plan the rear axle is kept
+    between the outermost right and left boundaries of the route's lanes there, half the ego's width plus
+    ``edge_margin_m`` inside them. A plan inside those bounds is returned unchanged (lane changes across the route's
+    lanes included); an ego that is already beyond a bound is brought back over ``reentry_m`` (or ``reentry_s`` at
+    its speed, whichever is longer); an ego more than ``max_excess_m`` beyond them (off the route: a car park, a
+    pick-up bay) is left alone.
+    """
+
+    enabled: bool = False
+    edge_margin_m: float = 0.1  # [m] kept between the ego's side and the outermost route-lane boundary
+    reentry_m: float = 20.0  # [m] shortest distance over which an ego beyond a bound is brought back inside
+    reentry_s: float = 3.0  # [s] ... or this long at its current speed, whichever is longer
+    max_excess_m: float = 2.0  # [m] an ego farther than this beyond the bounds is not on the route: no projection
+    station_step_m: float = 1.0  # [m] spacing of the stations at which the bounds are evaluated
+
+    def __post_init__(self) -> None:
+        own = "CarriagewayConfig"
+        check_bool(own, "enabled", self.enabled)
+        for name in ("edge_margin_m", "reentry_m", "reentry_s", "max_excess_m"):
+            check_number(own, name, getattr(self, name), 0)
+        check_number(own, "station_step_m", self.station_step_m, 0, low_open=True)
+
+
+@dataclass(frozen=True)
 class PHNNConfig:
     """Port-Hamiltonian guidance (paper Sec. IV-B, Eqs. 2-6)."""
 

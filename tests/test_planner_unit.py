@@ -81,6 +81,8 @@ def test_config_is_validated_in_init_and_nothing_is_loaded():
     assert PiDiMTPlannerConfig(speed_smoothing=None).smoothing_config() is None
     assert PiDiMTPlannerConfig(speed_smoothing={"enabled": False}).smoothing_config() is None
     assert PiDiMTPlannerConfig(speed_smoothing={"onset_s": 0.5}).smoothing_config().onset_s == 0.5
+    assert PiDiMTPlannerConfig(carriageway=None).carriageway_config() is None
+    assert PiDiMTPlannerConfig(carriageway={"edge_margin_m": 0.2}).carriageway_config().edge_margin_m == 0.2
     p = PiDiMTPlanner(checkpoint_path="/does/not/exist.pt")
     assert p._model is None and p.requires_scenario is False
     assert p.observation_type() is DetectionsTracks
@@ -217,6 +219,8 @@ def test_shipped_planner_yamls_name_existing_checkpoints() -> None:
     ({"collision_guidance": {"margin_m": float("inf")}}, "collision_guidance.*margin_m"),
     ({"collision_guidance": {"in_solver": "yes"}}, "collision_guidance.*in_solver"),
     ({"speed_smoothing": {"jerk_weight": float("nan")}}, "speed_smoothing.*jerk_weight"),
+    ({"carriageway": {"edge_margin_m": float("nan")}}, "carriageway.*edge_margin_m"),
+    ({"carriageway": {"margin_m": 0.1}}, "carriageway.*margin_m"),
     ({"collision_guidance": "on"}, "collision_guidance"),
 ])
 def test_settings_that_are_not_real_numbers_or_bools_are_refused(kwargs, field):

@@ -42,8 +42,8 @@ from nuplan.planning.simulation.planner.planner_report import PlannerReport
 from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTrajectory
 from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory
 
-from nuplan_pidimt.config import CollisionGuidanceConfig, FeatureConfig, SpeedSmoothingConfig, check_bool, \
-    check_number
+from nuplan_pidimt.config import CarriagewayConfig, CollisionGuidanceConfig, FeatureConfig, SpeedSmoothingConfig, \
+    check_bool, check_number
 from nuplan_pidimt.features.builder import build_features, collate, lanes_in_range, nearest_lane, scene_frame
 from nuplan_pidimt.features.raw import MapLane, RawScene
 from nuplan_pidimt.features.route import RouteCorrectionConfig
@@ -89,15 +89,19 @@ class PiDiMTPlannerConfig:
     # jerk-penalised re-timing of the final plan from the current speed and acceleration: SpeedSmoothingConfig
     # fields over its defaults (on by default; None or enabled: false -> off)
     speed_smoothing: Optional[Dict[str, Any]] = field(default_factory=lambda: {"enabled": True})
+    # lateral projection of the final plan onto the route's lanes: CarriagewayConfig fields over its defaults
+    # (None or enabled: false -> off)
+    carriageway: Optional[Dict[str, Any]] = None
 
     def __post_init__(self) -> None:
         own = "PiDiMTPlanner"
-        for name in ("collision_guidance", "speed_smoothing", "refine"):
+        for name in ("collision_guidance", "speed_smoothing", "carriageway", "refine"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Mapping):
                 raise ValueError(f"{own}.{name} must be a mapping of settings or null, got {value!r}")
         self.collision_config()  # a wrong key or value fails here, before any simulation starts
         self.smoothing_config()
+        self.carriageway_config()
         if not isinstance(self.mode, str) or self.mode not in MODES:
             raise ValueError(f"{own}.mode must be one of {MODES}, got {self.mode!r}")
         if not isinstance(self.device, str) or not DEVICE_PATTERN.fullmatch(self.device):
@@ -125,6 +129,10 @@ class PiDiMTPlannerConfig:
     def smoothing_config(self) -> Optional[SpeedSmoothingConfig]:
         """The validated speed-smoothing config, or None when off."""
         return _sampler_option("speed_smoothing", self.speed_smoothing, SpeedSmoothingConfig)
+
+    def carriageway_config(self) -> Optional[CarriagewayConfig]:
+        """The validated carriageway-projection config, or None when off."""
+        return _sampler_option("carriageway", self.carriageway, CarriagewayConfig)
 
 
 def _sampler_option(name: str, value: Optional[Mapping[str, Any]], cls: Type[Any]) -> Any:
@@ -266,6 +274,7 @@ class PiDiMTPlanner(AbstractPlanner):
         self._refiner: Any = None
         self._collision: Any = None
         self._smoother: Any = None
+        self._carriageway: Any = None
         self._logged_reasons: Set[str] = set()
         self._fallback_reasons: Dict[str, int] = {}
         self._feature_building_runtimes: List[float] = []
@@ -309,6 +318,11 @@ class PiDiMTPlanner(AbstractPlanner):
                 from nuplan_pidimt.physics.speed_profile import SpeedSmoother
 
                 self._smoother = SpeedSmoother(smoothing_cfg, self._features_cfg)
+            carriageway_cfg = self._cfg.carriageway_config()
+            if carriageway_cfg is not None:
+                from nuplan_pidimt.physics.carriageway import CarriagewayProjection
+
+                self._carriageway = CarriagewayProjection(carriageway_cfg, self._features_cfg)
         if self._cfg.refine_enabled:
             from nuplan_pidimt.nuplan import refine_adapter
 
@@ -384,6 +398,8 @@ class PiDiMTPlanner(AbstractPlanner):
                                generator=gen, use_phnn=self._cfg.use_phnn, collision=self._collision,
                                smoother=self._smoother)
             plan = out.ego[0].detach().cpu().numpy().astype(np.float64)
+            if self._carriageway is not None and np.all(np.isfinite(plan)):  # keep it on the route's lanes
+                plan = self._carriageway(plan, raw, frame)
             if frame is not None:  # route frame (s, d, relative heading) -> ego frame
                 plan = frame.poses_to_ego(plan)
             self._inference_runtimes.append(time.perf_counter() - t0)
