@@ -18,8 +18,15 @@ or foreign checkpoint and ``device=cuda`` without a GPU stop the command before 
 the devkit's runner report (``runner_report.parquet``, a ``succeeded`` / ``error_message`` row per simulation) is
 read: a failed simulation, or no score at all, is an error naming the count and the first reason.
 
+**Submission planner.** ``nuplan run_submission_planner planner=pidimt`` serves the planner over the devkit's
+gRPC protocol (leaderboard submissions; :mod:`nuplan_pidimt.nuplan.submission`, ``docs/submission.md``): the
+protobuf back-end the devkit's generated code needs is selected before anything imports protobuf (also for
+``run_simulation planner=remote_planner``), ``output_dir`` defaults to ``$NUPLAN_EXP_ROOT/submission_planner``,
+the planner, maps and port are checked before the server starts, and SIGTERM / SIGINT stop it cleanly (exit 0).
+
 Exit codes: the script's own when it fails; for ``run_simulation`` 1 when a simulation failed or no score was
-produced (``run_metric=false`` asks for none), 2 for usage errors, a planner that cannot start, or a missing devkit.
+produced (``run_metric=false`` asks for none), 2 for usage errors, a planner that cannot start (also the
+submission planner's start-up checks), or a missing devkit.
 """
 from __future__ import annotations
 
@@ -39,6 +46,7 @@ SCRIPTS: Dict[str, str] = {
     "run_metric_aggregator": "nuplan.planning.script.run_metric_aggregator",
     "run_nuboard": "nuplan.planning.script.run_nuboard",
     "run_training": "nuplan.planning.script.run_training",
+    "run_submission_planner": "nuplan.planning.script.run_submission_planner",
 }
 DEVKIT_MISSING = (
     "nuplan: nuplan-devkit is not installed in this Python ({python}).\n"
@@ -385,6 +393,25 @@ def run_script(name: str, overrides: List[str]) -> int:
     return 0
 
 
+def run_submission_planner(overrides: List[str]) -> int:
+    """``nuplan run_submission_planner``: start-up checks, then the devkit's script until SIGTERM / SIGINT."""
+    from nuplan_pidimt.nuplan import submission
+
+    try:
+        import nuplan.planning.script  # noqa: F401
+    except ImportError:
+        print(DEVKIT_MISSING.format(python=sys.executable), file=sys.stderr)
+        return 2
+    overrides = submission.submission_overrides(overrides, os.environ)
+    if not any(o in submission.INFO_FLAGS for o in overrides):
+        problem = submission.preflight_submission(overrides, _simulation_config_dir())
+        if problem is not None:
+            print(f"nuplan: {problem}\nnuplan: the submission planner was not started", file=sys.stderr)
+            return 2
+    with submission.clean_shutdown():
+        return run_script(submission.SCRIPT, overrides)
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] in ("-h", "--help", "help"):
@@ -394,6 +421,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     if name not in SCRIPTS:
         print(f"nuplan: unknown script {name!r}\n\n{_usage()}", file=sys.stderr)
         return 2
+    from nuplan_pidimt.nuplan import submission
+
+    os.environ.update(submission.protobuf_environment(name, overrides, os.environ))  # before protobuf is imported
+    if name == submission.SCRIPT:
+        return run_submission_planner(overrides)
     try:
         import nuplan.planning.script  # noqa: F401
     except ImportError:
