@@ -1,7 +1,8 @@
 """Benchmarks, printed as JSON lines (``pidimt bench ...``).
 
 ``pidimt bench model --preset NAME --steps N [--threads T] [--repeats R] [--warmup W] [--seed S] [--order K]
-[--no-phnn] [--collision] [--smoothing] [--agents N]``
+[--no-phnn] [--collision] [--smoothing] [--agents N | --in-range N] [--checkpoint CKPT]
+[--reference | --compile] [--against PATH]``
     Times one planning call, :func:`nuplan_pidimt.inference.sample_plans` on a batch of 1 (scene encoder +
     DPM-Solver++ with ``N`` steps (+1 denoise-to-zero call) + PHNN guidance when the preset enables it), on
     :func:`nuplan_pidimt.schema.random_batch` inputs of the schema's shapes, model in eval mode with random
@@ -14,10 +15,38 @@
     ``N``), every one of them valid, scattered around the ego as :func:`~nuplan_pidimt.schema.random_batch`
     places them (tens of metres); ``agents`` in the line is the number of valid neighbours. Compare
     ``--collision --agents 30`` with ``--collision --agents 300`` in the same process to see how the collision
-    constraint scales with crowds.
+    constraint scales with crowds. ``--checkpoint CKPT`` times that checkpoint's network with its trained weights
+    instead (``--preset`` is then ignored): a random-weight network's plans are all alike (adaLN-Zero outputs 0),
+    a trained one's run into the crowd as the planner's do.
+
+    ``--in-range N`` times what the planner does in a crowd instead: its whole planning call on
+    :func:`crowd_scene` with ``N`` agents within range, the features built from the raw scene (the nearest
+    ``num_neighbors`` kept, as in simulation; the network and the constraint see those) and sampled; ``agents``
+    is then the number the features kept.
 
     ``median_ms`` / ``p90_ms`` are wall-clock; ``cpu_median_ms`` is the process CPU time of a call summed over
-    threads (less sensitive to other processes competing for the cores, but not immune).
+    threads (less sensitive to other processes competing for the cores, but not immune). ``path`` is ``fast``
+    (the inference fast path the planner runs) or, with ``--reference``, ``reference`` (``sample_plans(...,
+    fast=False)``: the same plans, the plain code) or, with ``--compile``, ``compiled`` (the fast path with its
+    per-step blocks through ``torch.compile``, :meth:`~nuplan_pidimt.model.pidimt.PiDiMT.compile_inference`; the
+    warm-up calls compile, tens of seconds to minutes); ``load`` is the 1-minute load average when the line was
+    printed.
+
+    ``--against PATH`` also times Diffusion Planner's network from the checkout at ``PATH`` (its own code, imported
+    from there, never copied here; :mod:`nuplan_pidimt.bench_against`): random weights at its training defaults
+    (d = 192, 3 + 3 layers, 32 agents, 70 lanes, 25 route lanes, 10 predicted neighbours), the observation
+    normalisation and ``Diffusion_Planner.forward`` of its planner's step (encoder + 10-step DPM-Solver++),
+    batch 1, random inputs with the same fill of valid slots. The two calls alternate in the same process and
+    thread setting; it prints our line, its line (``"system": "diffusion_planner"``) and a
+    ``{"ratio_median", "ratio_cpu_median"}`` line (ours / theirs).
+
+``pidimt bench profile --preset NAME [--steps N] [--threads T] [--repeats R] [--collision] [--smoothing]
+[--agents N | --in-range N] [--checkpoint CKPT] [--reference] [--no-phnn]``
+    Where one planning call's time goes: wall ms per call of each stage (the scene encoder; each DiMT sub-path
+    kind summed over blocks and solver steps; the blocks' conditioning; the final layer; the PHNN; the collision
+    constraint; the speed smoothing; with ``--in-range`` the features) and ``rest`` (the solver's arithmetic,
+    the clamp, normalisation, glue), with
+    each stage's share. Stages are timed by hooks around the modules, which add a little time of their own.
 
 ``pidimt bench scan [--preset NAME] [--batch B] [--threads T] [--repeats R]``
     Times the Mamba selective-scan back-ends of :mod:`nuplan_pidimt.model.mamba` (forward, and forward +
@@ -28,10 +57,12 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
-from typing import Callable, Dict, List, Optional
+from pathlib import Path
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import torch
 
@@ -63,12 +94,66 @@ def _set_threads(threads: Optional[int]) -> int:
     return torch.get_num_threads()
 
 
-def bench_model(preset: str, steps: int, threads: Optional[int] = None, repeats: int = 20, warmup: int = 3,
-                seed: int = 0, order: Optional[int] = None, use_phnn: Optional[bool] = None,
-                collision: bool = False, smoothing: bool = False, agents: Optional[int] = None) -> Dict[str, object]:
-    """One planning call's latency; see the module docstring. ``collision``: with the collision constraint
-    (``CollisionGuidanceConfig`` defaults, as ``planner=pidimt`` runs it) on the random scene; ``smoothing``: with
-    the speed smoothing (``SpeedSmoothingConfig`` defaults); ``agents``: a crowd of that many valid neighbours."""
+def _load() -> Optional[float]:
+    """The 1-minute load average (None where the platform has none)."""
+    try:
+        return round(os.getloadavg()[0], 2)
+    except (AttributeError, OSError):
+        return None
+
+
+def crowd_scene(num_agents: int, seed: int = 0, cfg: Optional[Any] = None) -> Any:
+    """A synthetic :class:`~nuplan_pidimt.features.raw.RawScene` for ``--in-range``: the ego at the origin driving
+    +x at 8 m/s on the middle of five parallel 200 m lanes (3.5 m apart, all on its route) crossed by five others,
+    ``num_agents`` agents within 80 m (vehicles, a fifth of them pedestrians) moving at constant velocity over the
+    history, a few static objects. Deterministic for a seed."""
+    import numpy as np
+
+    from nuplan_pidimt.config import FeatureConfig
+    from nuplan_pidimt.features.raw import EgoTrack, MapLane, ObjectFrame, RawScene
+
+    f = cfg if cfg is not None else FeatureConfig()
+    rng = np.random.default_rng(seed)
+    times = np.arange(-(f.past_frames - 1), 1) * f.past_dt_s  # [V] ascending, 0 = now
+    v_ego = 8.0
+    ego = EgoTrack(times, np.stack([v_ego * times, np.zeros_like(times), np.zeros_like(times)], axis=1),
+                   np.tile([v_ego, 0.0], (times.size, 1)), np.zeros((times.size, 2)), np.zeros(times.size),
+                   np.zeros(times.size))
+    lanes = []
+    xs = np.linspace(-50.0, 150.0, 41)
+    for i, y in enumerate(np.arange(-2, 3) * 3.5):
+        centre = np.stack([xs, np.full_like(xs, y)], axis=1)
+        lanes.append(MapLane(f"along{i}", "rb_along", centre, centre + [0.0, 1.75], centre - [0.0, 1.75], 13.9))
+    for i, x in enumerate(np.linspace(-20.0, 100.0, 5)):
+        centre = np.stack([np.full_like(xs, x), xs - 50.0], axis=1)
+        lanes.append(MapLane(f"cross{i}", f"rb_cross{i}", centre, centre - [1.75, 0.0], centre + [1.75, 0.0], 11.1))
+    n = int(num_agents)
+    xy = rng.uniform(-80.0, 80.0, (n, 2))
+    xy[np.hypot(xy[:, 0], xy[:, 1]) < 6.0] += 10.0  # none on the ego
+    heading = rng.choice([0.0, np.pi / 2, np.pi, -np.pi / 2], n) + rng.normal(0.0, 0.1, n)
+    speed = rng.uniform(0.0, 10.0, n)
+    kinds = np.where(rng.random(n) < 0.2, 1, 0)
+    sizes = np.where(kinds[:, None] == 1, [[0.7, 0.7]], [[2.0, 4.8]])
+    vel = speed[:, None] * np.stack([np.cos(heading), np.sin(heading)], axis=1)
+    tokens = [f"agent{i}" for i in range(n)]
+    frames = [ObjectFrame(float(t), tokens, kinds, np.concatenate([xy + t * vel, heading[:, None]], axis=1), vel, sizes)
+              for t in times]
+    static_xy = rng.uniform(-40.0, 60.0, (8, 2))
+    static = ObjectFrame(0.0, [f"static{i}" for i in range(8)], np.full(8, 2), np.concatenate(
+        [static_xy, np.zeros((8, 1))], axis=1), np.zeros((8, 2)), np.full((8, 2), 0.5))
+    return RawScene(ego=ego, agent_frames=frames, static_objects=static, lanes=lanes,
+                    route_roadblock_ids=("rb_along",))
+
+
+def _planning_call(preset: str, steps: int, seed: int = 0, order: Optional[int] = None,
+                   use_phnn: Optional[bool] = None, collision: bool = False, smoothing: bool = False,
+                   agents: Optional[int] = None, fast: bool = True, checkpoint: Optional[str] = None,
+                   in_range: Optional[int] = None, compile_steps: bool = False
+                   ) -> Tuple[Callable[[], object], Any, Dict[str, Any]]:
+    """(one planning call as a function, the model, the scene batch) for :func:`bench_model` / :func:`bench_profile`;
+    with ``checkpoint`` its network and weights (and feature layout, ``agents`` replacing its neighbour count)
+    instead of ``preset`` with random initial weights; with ``in_range`` the planner's whole call on
+    :func:`crowd_scene`: features built (the nearest ``num_neighbors`` kept), then sampled."""
     import dataclasses
 
     from nuplan_pidimt.config import CollisionGuidanceConfig, SpeedSmoothingConfig
@@ -78,19 +163,32 @@ def bench_model(preset: str, steps: int, threads: Optional[int] = None, repeats:
     from nuplan_pidimt.physics.speed_profile import SpeedSmoother
     from nuplan_pidimt.schema import random_batch
 
-    if steps < 1 or repeats < 1 or warmup < 0:
-        raise ValueError(f"need steps >= 1, repeats >= 1, warmup >= 0; got {steps}, {repeats}, {warmup}")
+    if steps < 1:
+        raise ValueError(f"need steps >= 1, got {steps}")
     if agents is not None and agents < 1:
         raise ValueError(f"--agents must be >= 1, got {agents}")
-    n_threads = _set_threads(threads)
+    if in_range is not None and (in_range < 1 or agents is not None):
+        raise ValueError(f"--in-range must be >= 1 and excludes --agents, got {in_range}")
     torch.manual_seed(seed)
-    cfg = get_preset(preset)
+    trained = None
+    if checkpoint is not None:
+        from nuplan_pidimt.checkpoint import build_model, load_checkpoint
+
+        trained = build_model(load_checkpoint(checkpoint))
+    cfg = get_preset(preset) if trained is None else trained.cfg
     if agents is not None:
         f = cfg.features
         cfg = dataclasses.replace(cfg, features=dataclasses.replace(
             f, num_neighbors=agents, num_predicted_neighbors=min(f.num_predicted_neighbors, agents),
             max_vulnerable_agents=min(f.max_vulnerable_agents, agents)))
     model = PiDiMT(cfg).eval()
+    if trained is not None:  # no weight depends on the neighbour count
+        model.load_state_dict(trained.state_dict())
+        model.set_normalization(trained.normalization_stats())
+    if compile_steps:
+        if not fast:
+            raise ValueError("--compile compiles the fast path's steps; it excludes --reference")
+        model.compile_inference()
     batch = random_batch(cfg.features, batch_size=1, generator=torch.Generator().manual_seed(seed),
                          with_targets=False)
     if agents is not None:  # the crowd: every agent slot valid over the whole history (ego at the origin)
@@ -102,17 +200,173 @@ def bench_model(preset: str, steps: int, threads: Optional[int] = None, repeats:
     smoother = SpeedSmoother(SpeedSmoothingConfig(enabled=True), cfg.features) if smoothing else None
 
     def call() -> object:
-        return sample_plans(model, batch, steps=steps, generator=gen, order=order, use_phnn=use_phnn,
-                            collision=guard, smoother=smoother)
+        with torch.no_grad():
+            return sample_plans(model, batch, steps=steps, generator=gen, order=order, use_phnn=use_phnn,
+                                collision=guard, smoother=smoother, fast=fast)
 
-    with torch.no_grad():
+    if in_range is None:
+        return call, model, batch
+    from nuplan_pidimt.features import builder
+
+    raw = crowd_scene(in_range, seed, cfg.features)
+
+    def planner_call() -> object:  # as the planner's step: features from the raw scene, then the sampler
+        features = builder.build_features(raw, cfg.features, builder.scene_frame(raw, cfg.features))
+        with torch.no_grad():
+            return sample_plans(model, builder.collate([features]), steps=steps, generator=gen, order=order,
+                                use_phnn=use_phnn, collision=guard, smoother=smoother, fast=fast)
+
+    return planner_call, model, builder.collate([builder.build_features(raw, cfg.features,
+                                                                        builder.scene_frame(raw, cfg.features))])
+
+
+def bench_model(preset: str, steps: int, threads: Optional[int] = None, repeats: int = 20, warmup: int = 3,
+                seed: int = 0, order: Optional[int] = None, use_phnn: Optional[bool] = None,
+                collision: bool = False, smoothing: bool = False, agents: Optional[int] = None,
+                fast: bool = True, against: Optional[str] = None, checkpoint: Optional[str] = None,
+                in_range: Optional[int] = None, compile_steps: bool = False) -> List[Dict[str, object]]:
+    """One planning call's latency; see the module docstring. ``collision``: with the collision constraint
+    (``CollisionGuidanceConfig`` defaults, as ``planner=pidimt`` runs it) on the random scene; ``smoothing``: with
+    the speed smoothing (``SpeedSmoothingConfig`` defaults); ``agents``: a crowd of that many valid neighbours;
+    ``fast=False``: the reference path; ``against``: a Diffusion Planner checkout timed alternately with ours;
+    ``checkpoint``: time that network (its trained weights, so realistic plans for the constraint) instead.
+
+    :returns: our line, and with ``against`` Diffusion Planner's line and the ratio line.
+    """
+    if repeats < 1 or warmup < 0:
+        raise ValueError(f"need repeats >= 1, warmup >= 0; got {repeats}, {warmup}")
+    n_threads = _set_threads(threads)
+    if compile_steps and warmup < 1:
+        raise ValueError("--compile needs --warmup >= 1 (the first call compiles)")
+    call, model, batch = _planning_call(preset, steps, seed, order, use_phnn, collision, smoothing, agents, fast,
+                                        checkpoint, in_range, compile_steps)
+    other = None
+    if against is not None:
+        from nuplan_pidimt.bench_against import diffusion_planner_call
+
+        other, other_info = diffusion_planner_call(against, steps=steps, seed=seed)
+    if other is None:
         timing = _timeit(call, repeats, warmup)
-    return {"preset": preset, "params": sum(p.numel() for p in model.parameters()), "steps": steps,
+    else:
+        timing, other_timing = _timeit_pair(call, other, repeats, warmup)
+    cfg = model.cfg
+    ours = {"preset": preset if checkpoint is None else Path(checkpoint).name,
+            "params": sum(p.numel() for p in model.parameters()), "steps": steps,
             "threads": n_threads, **timing, "repeats": repeats,
             "phnn": model.phnn is not None and use_phnn is not False, "collision": collision,
             "smoothing": smoothing,
-            "agents": int(batch["agents_past_mask"][0, 1:, -1].sum()),
-            "order": cfg.sampler.order if order is None else order, "torch": torch.__version__}
+            "agents": int(batch["agents_past_mask"][0, 1:, -1].sum()), "in_range": in_range,
+            "order": cfg.sampler.order if order is None else order,
+            "path": ("compiled" if compile_steps else "fast") if fast else "reference",
+            "torch": torch.__version__, "load": _load()}
+    if other is None:
+        return [ours]
+    theirs = {"system": "diffusion_planner", **other_info, "steps": steps, "threads": n_threads, **other_timing,
+              "repeats": repeats, "torch": torch.__version__, "load": _load()}
+    ratio = {"ratio_median": round(timing["median_ms"] / other_timing["median_ms"], 3),
+             "ratio_cpu_median": round(timing["cpu_median_ms"] / other_timing["cpu_median_ms"], 3)}
+    return [{"system": "pidimt", **ours}, theirs, ratio]
+
+
+def _timeit_pair(a: Callable[[], object], b: Callable[[], object], repeats: int, warmup: int
+                 ) -> Tuple[Dict[str, float], Dict[str, float]]:
+    """:func:`_timeit` of two calls alternating (a, b, a, b, ...), so that both see the same machine state."""
+    for _ in range(warmup):
+        a()
+        b()
+    samples: Dict[int, Tuple[List[float], List[float]]] = {0: ([], []), 1: ([], [])}
+    for _ in range(repeats):
+        for i, fn in enumerate((a, b)):
+            c0, t0 = time.process_time(), time.perf_counter()
+            fn()
+            samples[i][0].append((time.perf_counter() - t0) * 1000.0)
+            samples[i][1].append((time.process_time() - c0) * 1000.0)
+    return _summary(*samples[0]), _summary(*samples[1])
+
+
+def _summary(times: List[float], cpu: List[float]) -> Dict[str, float]:
+    times = sorted(times)
+    p90 = times[min(len(times) - 1, int(round(0.9 * (len(times) - 1))))]
+    return {"median_ms": round(statistics.median(times), 3), "p90_ms": round(p90, 3),
+            "cpu_median_ms": round(statistics.median(cpu), 3)}
+
+
+def bench_profile(preset: str, steps: int = 10, threads: Optional[int] = None, repeats: int = 10, warmup: int = 2,
+                  seed: int = 0, use_phnn: Optional[bool] = None, collision: bool = False, smoothing: bool = False,
+                  agents: Optional[int] = None, fast: bool = True, checkpoint: Optional[str] = None,
+                  in_range: Optional[int] = None) -> Dict[str, object]:
+    """Per-stage wall time of one planning call; see the module docstring."""
+    if repeats < 1 or warmup < 0:
+        raise ValueError(f"need repeats >= 1, warmup >= 0; got {repeats}, {warmup}")
+    n_threads = _set_threads(threads)
+    call, model, batch = _planning_call(preset, steps, seed, None, use_phnn, collision, smoothing, agents, fast,
+                                        checkpoint, in_range)
+    acc: Dict[str, float] = {}
+    timed: List[Tuple[Any, str, Any]] = []  # (object, attribute, original) to restore
+    depth = [0]  # only the outermost timed call counts: stages do not overlap
+
+    def timer(label: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def timed_fn(*args: Any, **kwargs: Any) -> Any:
+            depth[0] += 1
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                depth[0] -= 1
+                if depth[0] == 0:
+                    acc[label] = acc.get(label, 0.0) + time.perf_counter() - t0
+        return timed_fn
+
+    def wrap(obj: Any, name: str, label: str) -> None:
+        original = obj.__dict__.get(name)
+        timed.append((obj, name, original))
+        setattr(obj, name, timer(label, getattr(obj, name)))
+
+    wrap(model, "encode", "encoder")
+    for block in model.blocks:
+        wrap(block, "modulation", "conditioning")
+        for kind, path in zip(block.kinds, block.paths):
+            wrap(path, "forward", kind)
+            if hasattr(path, "forward_inference"):
+                wrap(path, "forward_inference", kind)
+    wrap(model, "prepare_steps", "conditioning")
+    wrap(model.final, "forward_modulated", "final_layer")
+    if model.phnn is not None:
+        wrap(model.phnn, "forward", "phnn")
+    from nuplan_pidimt.features import builder
+    from nuplan_pidimt.physics import collision as collision_mod
+    from nuplan_pidimt.physics import speed_profile
+
+    for name in ("build_features", "scene_frame"):  # --in-range: the features of the raw scene
+        wrap(builder, name, "features")
+
+    classes = [(collision_mod.CollisionGuidance, "apply", "collision"), (speed_profile.SpeedSmoother, "apply",
+                                                                         "smoothing")]
+    for cls, name, label in classes:  # per class: the constraint's variant() makes new instances
+        timed.append((cls, name, cls.__dict__[name]))
+        setattr(cls, name, timer(label, cls.__dict__[name]))
+    try:
+        for _ in range(warmup):
+            call()
+        acc.clear()
+        t0 = time.perf_counter()
+        for _ in range(repeats):
+            call()
+        total = (time.perf_counter() - t0) / repeats * 1000.0
+    finally:
+        for obj, name, original in reversed(timed):
+            if original is None:
+                delattr(obj, name)
+            else:
+                setattr(obj, name, original)
+    stages = {k: round(v / repeats * 1000.0, 2) for k, v in sorted(acc.items(), key=lambda kv: -kv[1])}
+    stages["rest"] = round(total - sum(stages.values()), 2)
+    return {"preset": preset if checkpoint is None else Path(checkpoint).name, "steps": steps,
+            "threads": n_threads, "repeats": repeats, "collision": collision,
+            "smoothing": smoothing, "agents": int(batch["agents_past_mask"][0, 1:, -1].sum()), "in_range": in_range,
+            "path": "fast" if fast else "reference", "total_ms": round(total, 2), "stages_ms": stages,
+            "share": {k: round(v / total, 3) for k, v in stages.items()}, "torch": torch.__version__,
+            "load": _load()}
 
 
 def bench_scan(preset: str = "base", batch: int = 1, threads: Optional[int] = None, repeats: int = 50,
@@ -185,6 +439,30 @@ def _parser() -> argparse.ArgumentParser:
                    help="with the speed smoothing (SpeedSmoothingConfig defaults, as planner=pidimt)")
     m.add_argument("--agents", type=int, default=None,
                    help="a crowd of this many valid neighbour agents (default: the preset's scene, 70%% valid)")
+    m.add_argument("--in-range", type=int, default=None,
+                   help="the planner's whole call (features + sampling) on a synthetic scene with this many agents "
+                        "in range, of which the features keep the nearest num_neighbors")
+    m.add_argument("--compile", action="store_true",
+                   help="the fast path's steps through torch.compile (PiDiMT.compile_inference; warm-up compiles)")
+    m.add_argument("--checkpoint", default=None,
+                   help="time this checkpoint's network and weights (realistic plans) instead of --preset")
+    m.add_argument("--reference", action="store_true",
+                   help="the reference path (sample_plans fast=False; the same plans) instead of the fast path")
+    m.add_argument("--against", metavar="PATH", default=None,
+                   help="also time Diffusion Planner's network from its checkout at PATH, alternating with ours")
+    pr = sub.add_parser("profile", help="where one planning call's time goes, per stage")
+    pr.add_argument("--preset", default="base", choices=sorted(PRESETS))
+    pr.add_argument("--steps", type=int, default=10)
+    pr.add_argument("--threads", type=int, default=None)
+    pr.add_argument("--repeats", type=int, default=10)
+    pr.add_argument("--warmup", type=int, default=2)
+    pr.add_argument("--no-phnn", action="store_true")
+    pr.add_argument("--collision", action="store_true")
+    pr.add_argument("--smoothing", action="store_true")
+    pr.add_argument("--agents", type=int, default=None)
+    pr.add_argument("--reference", action="store_true")
+    pr.add_argument("--checkpoint", default=None)
+    pr.add_argument("--in-range", type=int, default=None)
     s = sub.add_parser("scan", help="speed of the Mamba selective-scan back-ends")
     s.add_argument("--preset", default="base", choices=sorted(PRESETS))
     s.add_argument("--batch", type=int, default=1)
@@ -198,9 +476,17 @@ def main(argv: Optional[List[str]] = None) -> int:
     args = _parser().parse_args(sys.argv[1:] if argv is None else argv)
     try:
         if args.what == "model":
-            print(json.dumps(bench_model(args.preset, args.steps, args.threads, args.repeats, args.warmup,
-                                         args.seed, args.order, False if args.no_phnn else None,
-                                         args.collision, args.smoothing, args.agents)), flush=True)
+            for line in bench_model(args.preset, args.steps, args.threads, args.repeats, args.warmup, args.seed,
+                                    args.order, False if args.no_phnn else None, args.collision, args.smoothing,
+                                    args.agents, not args.reference, args.against, args.checkpoint,
+                                    args.in_range, args.compile):
+                print(json.dumps(line), flush=True)
+        elif args.what == "profile":
+            print(json.dumps(bench_profile(args.preset, args.steps, args.threads, args.repeats, args.warmup,
+                                           use_phnn=False if args.no_phnn else None, collision=args.collision,
+                                           smoothing=args.smoothing, agents=args.agents,
+                                           fast=not args.reference, checkpoint=args.checkpoint,
+                                           in_range=args.in_range)), flush=True)
         else:
             for line in bench_scan(args.preset, args.batch, args.threads, args.repeats, args.warmup):
                 print(json.dumps(line), flush=True)

@@ -56,7 +56,7 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
                  temperature: Optional[float] = None, generator: Optional[torch.Generator] = None,
                  use_phnn: Optional[bool] = None, order: Optional[int] = None,
                  denoise_to_zero: bool = True, collision: Optional[CollisionGuidance] = None,
-                 smoother: Optional[SpeedSmoother] = None) -> PlanOutput:
+                 smoother: Optional[SpeedSmoother] = None, fast: bool = True) -> PlanOutput:
     """Sample one plan per scene (see the module docstring).
 
     :param model: a PiDiMT (``cfg``, ``normalizer``, ``phnn``, ``encode``, ``denoise``); put it in eval mode.
@@ -71,6 +71,10 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
     :param smoother: jerk-penalised re-timing of the ego plan from the current speed and acceleration after the
         PHNN (None: off); with a ``collision`` constraint, kept only for samples it finds clear (with the
         smoother's ``accept_headway_s`` added to its headway), the others keep the un-eased plan.
+    :param fast: the inference fast path (default): with a model that has ``prepare_steps`` (PiDiMT), a fast
+        context whose conditioning is computed once for all solver times (:mod:`nuplan_pidimt.model.pidimt`),
+        and the collision constraint's scene work shared by all its passes. Same plans as ``fast=False`` (the
+        reference path) to float rounding (``tests/test_fast_path.py``).
     """
     cfg = model.cfg
     steps = cfg.sampler.steps if steps is None else int(steps)
@@ -89,8 +93,9 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
     from nuplan_pidimt.model.pidimt import current_state
 
     with torch.no_grad():
-        # 1. encode once
-        ctx = model.encode(batch)
+        # 1. encode once (the fast path also prepares every solver time's conditioning, below)
+        prepare = getattr(model, "prepare_steps", None) if fast else None
+        ctx = model.encode(batch, fast=True) if prepare is not None else model.encode(batch)
         current = current_state(batch, cfg)  # [B, N, 4] physical
         cur_n = model.normalizer.normalize_state(current)  # [B, N, 4]
         b, n = cur_n.shape[:2]
@@ -108,7 +113,7 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
 
         def constrain(x0: Tensor, t: Tensor) -> Tensor:  # collision constraint on the ego row, physical units
             phys = model.normalizer.denormalize_state(clamp_current(x0))
-            ego, _ = collision.apply(phys[:, 0], batch, phys[:, 1:], ctx.agent_valid[:, 1:])
+            ego, _ = collision.apply(phys[:, 0], batch, phys[:, 1:], ctx.agent_valid[:, 1:], fast=fast)
             return torch.cat([model.normalizer.normalize_state(ego).unsqueeze(1), x0[:, 1:]], dim=1)
 
         constrained = collision is not None and collision.cfg.enabled
@@ -116,6 +121,8 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
         # 3. DPM-Solver++
         solver = DPMSolverPP(VPSDE.from_config(cfg.diffusion), objective=cfg.diffusion.objective, order=order,
                              spacing=cfg.sampler.spacing)
+        if prepare is not None:
+            prepare(ctx, solver.times(steps).tolist())
         x0 = solver.sample(model_fn, x_t, steps=steps, correction_fn=clamp_current, denoise_to_zero=denoise_to_zero,
                            data_fn=constrain if constrained and collision.cfg.in_solver else None)
         # 4. physical units
@@ -135,11 +142,11 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
             clear = torch.ones(ego.shape[0], dtype=torch.bool, device=ego.device)
             if constrained:  # the eased plan only where it runs into nothing: braking for an obstacle stays
                 check = collision.variant(headway_s=collision.cfg.headway_s + smoother.cfg.accept_headway_s)
-                _, eased_delay = check.apply(eased, batch, plans[:, 1:], ctx.agent_valid[:, 1:])
+                _, eased_delay = check.apply(eased, batch, plans[:, 1:], ctx.agent_valid[:, 1:], fast=fast)
                 clear = eased_delay.amax(-1) <= 0.0  # clear with more headway => clear with the constraint's
         if constrained and collision.cfg.after_phnn:
             if clear is None or not bool(clear.all()):  # the un-eased plan's pass, unless no sample needs it
-                ego, delay = collision.apply(ego, batch, plans[:, 1:], ctx.agent_valid[:, 1:])
+                ego, delay = collision.apply(ego, batch, plans[:, 1:], ctx.agent_valid[:, 1:], fast=fast)
             else:
                 delay = torch.zeros_like(ego[:, 1:, 0])
         if eased is not None:

@@ -55,3 +55,82 @@ def test_bench_model_agents_option_makes_a_crowd(capsys: pytest.CaptureFixture) 
     assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["agents"] < 32  # the preset's scene
     assert bench.main(["model", "--preset", "small", "--agents", "0"]) == 2
     assert "--agents" in capsys.readouterr().err
+
+
+FAKE_PLANNER = '''
+import torch
+from torch import nn
+
+
+class Diffusion_Planner(nn.Module):  # the checkout's entry point: config in, forward(inputs) -> (enc, dec)
+    def __init__(self, config):
+        super().__init__()
+        self.config = config
+        self.lin = nn.Linear(config.lane_state_dim, config.hidden_dim)
+
+    def forward(self, inputs):
+        enc = {"encoding": self.lin(inputs["lanes"]).mean(2)}
+        return enc, {"prediction": torch.zeros(1, 1 + self.config.predicted_neighbor_num, 80, 4)}
+'''
+FAKE_NORMALIZER = '''
+import json
+
+
+class StateNormalizer:
+    @classmethod
+    def from_json(cls, args):
+        json.load(open(args.normalization_file_path))
+        return cls()
+
+
+class ObservationNormalizer:
+    @classmethod
+    def from_json(cls, args):
+        return cls()
+
+    def __call__(self, data):
+        return data
+'''
+
+
+def _fake_checkout(root) -> None:  # type: ignore[no-untyped-def]
+    for sub in ("diffusion_planner", "diffusion_planner/model", "diffusion_planner/utils"):
+        (root / sub).mkdir(parents=True, exist_ok=True)
+        (root / sub / "__init__.py").write_text("")
+    (root / "diffusion_planner/model/diffusion_planner.py").write_text(FAKE_PLANNER)
+    (root / "diffusion_planner/utils/normalizer.py").write_text(FAKE_NORMALIZER)
+    (root / "normalization.json").write_text("{}")
+
+
+def test_bench_against_prints_both_systems_side_by_side(tmp_path, capsys: pytest.CaptureFixture) -> None:
+    """--against PATH imports the checkout's own Diffusion_Planner (here a stand-in of that layout) and times it
+    alternately with ours: our line, its line, the ratio line."""
+    _fake_checkout(tmp_path)
+    assert bench.main(["model", "--preset", "small", "--steps", "10", "--repeats", "2", "--warmup", "1",
+                       "--against", str(tmp_path)]) == 0
+    ours, theirs, ratio = [json.loads(ln) for ln in capsys.readouterr().out.splitlines() if ln.strip()]
+    assert ours["system"] == "pidimt" and ours["path"] == "fast" and ours["steps"] == 10
+    assert theirs["system"] == "diffusion_planner" and theirs["checkout"] == str(tmp_path.resolve())
+    assert theirs["params"] == 12 * 192 + 192 and theirs["median_ms"] > 0
+    assert ratio["ratio_median"] == pytest.approx(ours["median_ms"] / theirs["median_ms"], rel=1e-2)
+    assert bench.main(["model", "--preset", "small", "--steps", "5", "--against", str(tmp_path)]) == 2
+    assert "10 steps" in capsys.readouterr().err
+    assert bench.main(["model", "--preset", "small", "--steps", "10", "--against", str(tmp_path / "nope")]) == 2
+    assert "not a Diffusion Planner checkout" in capsys.readouterr().err
+
+
+def test_bench_profile_reference_and_in_range(capsys: pytest.CaptureFixture) -> None:
+    assert bench.main(["profile", "--preset", "small", "--steps", "2", "--repeats", "1", "--warmup", "0",
+                       "--collision", "--smoothing"]) == 0
+    rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    for stage in ("encoder", "mamba", "moe", "cross_attn", "phnn", "collision", "smoothing", "rest"):
+        assert stage in rec["stages_ms"], stage
+    assert rec["path"] == "fast" and 0.95 < sum(rec["share"].values()) < 1.05
+    assert bench.main(["model", "--preset", "small", "--steps", "2", "--repeats", "1", "--warmup", "0",
+                       "--reference"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["path"] == "reference"
+    assert bench.main(["model", "--preset", "small", "--steps", "2", "--repeats", "1", "--warmup", "0",
+                       "--collision", "--in-range", "60"]) == 0
+    rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert rec["in_range"] == 60 and 20 <= rec["agents"] <= 32  # the features keep the nearest 32
+    assert bench.main(["model", "--preset", "small", "--in-range", "60", "--agents", "5"]) == 2

@@ -143,9 +143,9 @@ def test_real_network_encodes_once_and_is_seeded() -> None:
     calls = []
     original = model.encode
 
-    def spy(batch):
+    def spy(batch, **kwargs):  # type: ignore[no-untyped-def]
         calls.append(1)
-        return original(batch)
+        return original(batch, **kwargs)
 
     model.encode = spy  # instance attribute shadows the method
     batch = make_batch(5)

@@ -115,6 +115,11 @@ class DPMSolverPP:
             orders.append(o)
         return orders
 
+    def times(self, steps: int, t_start: float = 1.0, t_end: Optional[float] = None) -> Tensor:
+        """The ``steps + 1`` times (float64) at which :meth:`sample` calls ``model_fn`` (the last one only with
+        ``denoise_to_zero``): a model can prepare its per-time work for all of them at once."""
+        return solver_timesteps(self.sde, steps, self.spacing, t_start, t_end)
+
     def sample(self, model_fn: ModelFn, x_start: Tensor, steps: int = 10,
                correction_fn: Optional[CorrectionFn] = None, t_start: float = 1.0, t_end: Optional[float] = None,
                denoise_to_zero: bool = True, data_fn: Optional[DataFn] = None) -> Tensor:

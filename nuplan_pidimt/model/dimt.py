@@ -25,6 +25,7 @@ import math
 from typing import Optional
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from nuplan_pidimt.config import ModelConfig
@@ -99,8 +100,7 @@ class DiMTBlock(nn.Module):
         """:param memory_kv: optional :meth:`precompute_memory` of ``memory`` (same result, cheaper).
         :param token_bias: / :param memory_bias: optional :func:`~nuplan_pidimt.model.layers.attention_bias`
         of ``token_mask`` / ``memory_mask``, shared by all blocks of a call (same result, cheaper)."""
-        mods = torch.addcmul(self._mod_offset, self.adaLN_modulation(y), self._mod_factor)  # [B, 3 n d]
-        mods = mods.unsqueeze(1).chunk(3 * len(self.kinds), dim=-1)  # 3 n x [B, 1, d]
+        mods = self.modulation(y).unsqueeze(1).chunk(3 * len(self.kinds), dim=-1)  # 3 n x [B, 1, d]
         for i, (kind, norm, path) in enumerate(zip(self.kinds, self.norms, self.paths)):
             shift, one_plus_scale, gate = mods[3 * i], mods[3 * i + 1], mods[3 * i + 2]
             h = torch.addcmul(shift, norm(x), one_plus_scale)  # adaLN: LN(x) * (1 + scale) + shift, [B, N, d]
@@ -115,6 +115,34 @@ class DiMTBlock(nn.Module):
             else:
                 out = path(h)
             x = torch.addcmul(x, gate, out)  # x + r * gate * SubPath(h), [B, N, d]
+        return x
+
+
+    def modulation(self, y: Tensor) -> Tensor:
+        """(shift, 1 + scale, r * gate) of every sub-path from the conditioning vector y [..., d] -> [..., 3 n d]
+        (one GEMM; :meth:`forward` computes it per call, the sampler's fast path once for all its steps)."""
+        return torch.addcmul(self._mod_offset, self.adaLN_modulation(y), self._mod_factor)
+
+    def forward_inference(self, x: Tensor, mods: Tensor, memory_kv: Tensor, token_mask: Optional[Tensor],
+                          token_bias: Optional[Tensor], memory_bias: Optional[Tensor]) -> Tensor:
+        """:meth:`forward` for inference (no autograd graph) with the modulation precomputed (:meth:`modulation`
+        of y, [B, 3 n d]) and the cross-attention keys / values cached (:meth:`precompute_memory`); Mamba and
+        the MoE run their inference paths. Same function as :meth:`forward`, to float rounding."""
+        chunks = mods.unsqueeze(1).chunk(3 * len(self.kinds), dim=-1)  # 3 n x [B, 1, d]
+        d = x.shape[-1]
+        for i, (kind, path) in enumerate(zip(self.kinds, self.paths)):
+            h = torch.addcmul(chunks[3 * i], F.layer_norm(x, (d,), eps=1e-6), chunks[3 * i + 1])  # adaLN
+            if kind == "mamba":
+                out = path.forward_inference(h, mask=token_mask)
+            elif kind == "self_attn":
+                out = path(h, key_mask=token_mask, attn_bias=token_bias)
+            elif kind == "cross_attn":
+                out = path(h, kv=memory_kv, attn_bias=memory_bias)
+            elif kind == "moe":
+                out = path.forward_inference(h, mask=token_mask)
+            else:
+                out = path(h)
+            x = torch.addcmul(x, chunks[3 * i + 2], out)  # x + r * gate * SubPath(h)
         return x
 
 
@@ -133,5 +161,9 @@ class FinalLayer(nn.Module):
             nn.init.zeros_(layer.bias)
 
     def forward(self, x: Tensor, y: Tensor) -> Tensor:
-        shift, scale = self.adaLN_modulation(y).chunk(2, dim=-1)  # [B, d] each
+        return self.forward_modulated(x, self.adaLN_modulation(y))
+
+    def forward_modulated(self, x: Tensor, mods: Tensor) -> Tensor:
+        """:meth:`forward` with the modulation ``adaLN_modulation(y)`` [B, 2 d] given (precomputed)."""
+        shift, scale = mods.chunk(2, dim=-1)  # [B, d] each
         return self.linear(_modulate(self.norm(x), shift, scale))  # [B, N, d_out]

@@ -28,6 +28,7 @@ from __future__ import annotations
 from typing import Dict, Optional, Tuple
 
 import torch
+import torch.nn.functional as F
 from torch import Tensor, nn
 
 from nuplan_pidimt.config import ModelConfig
@@ -46,10 +47,25 @@ MODALITY_AGENT, MODALITY_STATIC, MODALITY_LANE = 0, 1, 2
 # lean enough that the encoder costs a fraction of a 10-step planning call on a 2-core CPU.
 MIXER_CHANNEL_RATIO = 2.0 / 3.0
 MIXER_TOKEN_HIDDEN = 64
+# Inference fast path: a Mixer encoder of many elements (a crowd of agents) runs in chunks of about this many
+# rows (elements x frames / points), so that its [rows, d] and [elements, d, token hidden] intermediates stay in
+# cache; the elements are independent, so the encodings are the same (bit for bit, measured). Measured on the
+# loaded 2-core CPU (1 thread), base, 301 agents: 187 ms whole, 112 ms in chunks of 64 agents (1,344 rows).
+MIXER_CHUNK_ROWS = 1344
 
 
 def _mask_rows(x: Tensor, mask: Tensor) -> Tensor:
     return x * mask.to(x.dtype).unsqueeze(-1)
+
+
+def _token_mix(mlp: MLP, h: Tensor, fast: bool) -> Tensor:
+    """The token-mixing MLP across the P rows of h [B', P, C] -> [B', P, C]: ``mlp`` on ``h`` transposed, or
+    (``fast``, inference) the same two layers as batched matmuls from the left, with no transposed copies."""
+    if not fast:
+        return mlp(h.transpose(1, 2)).transpose(1, 2)
+    n = h.shape[0]
+    g = F.gelu(torch.baddbmm(mlp.fc1.bias[:, None], mlp.fc1.weight.expand(n, -1, -1), h))  # [B', hidden, C]
+    return torch.baddbmm(mlp.fc2.bias[:, None], mlp.fc2.weight.expand(n, -1, -1), g)  # [B', P, C]
 
 
 class MixerBlock(nn.Module):
@@ -62,10 +78,11 @@ class MixerBlock(nn.Module):
         self.norm_channel = nn.LayerNorm(dim)
         self.channel_mlp = MLP(dim, channel_hidden, dim, dropout)
 
-    def forward(self, x: Tensor, mask: Tensor) -> Tensor:
-        """:param x: [B', P, C]. :param mask: [B', P] bool. :returns: [B', P, C], masked rows zero."""
+    def forward(self, x: Tensor, mask: Tensor, fast: bool = False) -> Tensor:
+        """:param x: [B', P, C]. :param mask: [B', P] bool. :param fast: token mixing without transposes
+        (inference, the same function). :returns: [B', P, C], masked rows zero."""
         h = _mask_rows(self.norm_token(x), mask)  # padded rows enter no token mix
-        x = x + _mask_rows(self.token_mlp(h.transpose(1, 2)).transpose(1, 2), mask)  # [B', P, C]
+        x = x + _mask_rows(_token_mix(self.token_mlp, h, fast), mask)  # [B', P, C]
         x = x + _mask_rows(self.channel_mlp(self.norm_channel(x)), mask)
         return x
 
@@ -86,20 +103,27 @@ class MixerEncoder(nn.Module):
         self.norm = nn.LayerNorm(d_model)
         self.out = MLP(d_model, hidden, d_model, dropout)
 
-    def forward(self, x: Tensor, mask: Tensor, element_mask: Optional[Tensor] = None) -> Tensor:
+    def forward(self, x: Tensor, mask: Tensor, element_mask: Optional[Tensor] = None, fast: bool = False) -> Tensor:
         """:param x: [B', P, C_in]. :param mask: [B', P] valid rows. :param element_mask: [B'] elements to
         encode (on CPU the others get 0 without being computed, so padding costs nothing; on CUDA all rows are
-        computed for static shapes and the caller masks padded elements). :returns: [B', d]."""
+        computed for static shapes and the caller masks padded elements). :param fast: the inference path
+        (no autograd): elements in chunks of about :data:`MIXER_CHUNK_ROWS` rows on CPU, token mixing without
+        transposes (:func:`_token_mix`); the same encodings to float rounding. :returns: [B', d]."""
         if element_mask is not None and not x.is_cuda:  # CUDA keeps static shapes: compute all, pool masks them
             idx = element_mask.nonzero(as_tuple=True)[0]
             out = x.new_zeros(x.shape[0], self.norm.normalized_shape[0])
             if idx.numel() == 0:
                 return out
-            return out.index_copy(0, idx, self.forward(x.index_select(0, idx), mask.index_select(0, idx)))
+            return out.index_copy(0, idx, self.forward(x.index_select(0, idx), mask.index_select(0, idx),
+                                                       fast=fast))
+        step = max(1, MIXER_CHUNK_ROWS // max(1, x.shape[1]))
+        if fast and not x.is_cuda and x.shape[0] > step:
+            return torch.cat([self.forward(x[i:i + step], mask[i:i + step], fast=True)
+                              for i in range(0, x.shape[0], step)])
         h = _mask_rows(self.channel_pre(x), mask)  # [B', P, d]
-        h = _mask_rows(self.token_pre(h.transpose(1, 2)).transpose(1, 2), mask)  # [B', P, d]
+        h = _mask_rows(_token_mix(self.token_pre, h, fast), mask)  # [B', P, d]
         for block in self.blocks:
-            h = block(h, mask)
+            h = block(h, mask, fast)
         pooled = masked_mean(self.norm(h), mask, dim=1)  # [B', d]
         return self.out(pooled)
 
@@ -124,11 +148,11 @@ class LaneEncoder(nn.Module):
             nn.init.normal_(self.unknown_speed_token, std=0.02)
 
     def forward(self, lanes: Tensor, lane_mask: Tensor, speed_limit: Optional[Tensor] = None,
-                has_speed_limit: Optional[Tensor] = None) -> Tensor:
+                has_speed_limit: Optional[Tensor] = None, fast: bool = False) -> Tensor:
         b, n, p, _ = lanes.shape
         point_mask = lane_mask.unsqueeze(-1).expand(b, n, p).reshape(b * n, p)  # every point of a real lane
         h = self.mixer(lanes[..., LANE_GEOMETRY].reshape(b * n, p, -1), point_mask,
-                       element_mask=lane_mask.reshape(b * n)).view(b, n, -1)  # [B, L, d]
+                       element_mask=lane_mask.reshape(b * n), fast=fast).view(b, n, -1)  # [B, L, d]
         h = h + self.light_emb(lanes[..., LANE_LIGHT].mean(dim=2))  # mean one-hot over points -> [B, L, d]
         if self.use_speed_limit:
             known = self.speed_emb(speed_limit.unsqueeze(-1))  # [B, L, d]
@@ -203,8 +227,10 @@ class SceneEncoder(nn.Module):
         agents[:, 0, -1, AgentChannel.VX:AgentChannel.VY + 1] = torch.where(drop[:, None], torch.zeros_like(vel), vel)
         return agents, frame_mask, (~drop).to(agents.dtype)
 
-    def forward(self, raw: Dict[str, Tensor], norm: Dict[str, Tensor]) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
+    def forward(self, raw: Dict[str, Tensor], norm: Dict[str, Tensor], fast: bool = False
+                ) -> Tuple[Tensor, Tensor, Tensor, Tensor]:
         """:param raw: the physical batch (used only for lane directions). :param norm: normalised batch.
+        :param fast: the inference path of the Mixer encoders (:meth:`MixerEncoder.forward`; the same encodings).
 
         :returns: memory [B, M, d] (fused A + S + L tokens then R route tokens), memory_mask [B, M],
             route [B, d], agent_valid [B, A].
@@ -217,7 +243,7 @@ class SceneEncoder(nn.Module):
         agent_valid = frame_mask[:, :, -1]  # [B, A] current-state validity
         # 1. agents: Mixer over the observed frames, type embedding of the current frame
         h_agent = self.agent_mixer(agents[..., AGENT_KINEMATIC].reshape(b * a, v, -1), frame_mask.reshape(b * a, v),
-                                   element_mask=agent_valid.reshape(b * a)).view(b, a, -1)  # [B, A, d]
+                                   element_mask=agent_valid.reshape(b * a), fast=fast).view(b, a, -1)  # [B, A, d]
         h_agent = h_agent + self.agent_type_emb(agents[:, :, -1, AGENT_TYPE])
         ego_dyn = self.ego_dynamics(norm["ego_current"][:, EGO_DYNAMICS])  # [B, d] real ego dynamics input
         if keep_ego_state is not None:
@@ -231,7 +257,7 @@ class SceneEncoder(nn.Module):
         # 3. lanes
         lane_mask = norm["lanes_mask"]
         h_lane = self.lane_encoder(norm["lanes"], lane_mask, norm["lanes_speed_limit"],
-                                   norm["lanes_has_speed_limit"] & lane_mask)  # [B, L, d]
+                                   norm["lanes_has_speed_limit"] & lane_mask, fast=fast)  # [B, L, d]
         h_lane = h_lane + self.pos_emb(_pos_semantic(_lane_pose(raw["lanes"], norm["lanes"]), MODALITY_LANE))
         # 4. fusion over all scene tokens (padded tokens masked as keys, zeroed as outputs)
         tokens = torch.cat([h_agent, h_static, h_lane], dim=1)  # [B, A + S + L, d]
@@ -242,7 +268,7 @@ class SceneEncoder(nn.Module):
         tokens = _mask_rows(self.fusion_norm(tokens), mask)
         # 5. route lanes: tokens for cross-attention and one pooled route vector for the condition y
         route_mask = norm["route_lanes_mask"]
-        h_route = self.route_encoder(norm["route_lanes"], route_mask)  # [B, R, d]
+        h_route = self.route_encoder(norm["route_lanes"], route_mask, fast=fast)  # [B, R, d]
         h_route = _mask_rows(h_route + self.pos_emb(_pos_semantic(
             _lane_pose(raw["route_lanes"], norm["route_lanes"]), MODALITY_LANE)), route_mask)
         route = self.route_out(masked_mean(h_route, route_mask, dim=1))  # [B, d]

@@ -22,6 +22,12 @@ Recurrence (Mamba, Gu & Dao 2023, Alg. 2 with ZOH for A and Euler for B), per ch
     h_t     = exp(delta_t * A) * h_{t-1} + delta_t * B_t * u_t
     y_t     = <C_t, h_t> + D * u_t;   out_t = y_t * silu(z_t)
 
+Inference fast path. :meth:`Mamba.forward_inference` computes the same function without autograd support,
+in the ``[B, L, D]`` layout (no transposes), with the delta bias folded into the ``dt_proj`` GEMM, the causal
+conv as one unfolded multiply-sum and the sequential recurrence accumulated in place into one ``[B, L, D, N]``
+buffer (``C_t h_t`` for all ``t`` as one batched matmul). It is what the planner's sampler runs (``fast=True``);
+``forward`` stays the reference (tested equal to float rounding).
+
 Padding. In the decoder the sequence is the agent-token axis (ego first, neighbours nearest first). With a
 token mask, :class:`Mamba` (1) zeroes padded tokens before the depthwise causal conv, so they add nothing to
 any later token's conv window, and (2) sets their ``delta`` to exactly 0 (pre-softplus value -1e4, whose
@@ -241,6 +247,41 @@ class Mamba(nn.Module):
         if self.conv1d.bias is not None:
             out = out + self.conv1d.bias[:, None]
         return out
+
+    def forward_inference(self, hidden_states: Tensor, mask: Optional[Tensor] = None) -> Tensor:
+        """:meth:`forward` for inference (no autograd graph, any device but the CUDA kernel's): the same function,
+        fewer and cheaper operations (module docstring, "Inference fast path"). Padded tokens' ``delta`` is set to
+        exactly 0 after the softplus, which is what the reference's ``-1e4`` pre-softplus value gives.
+
+        :param hidden_states: [B, L, d_model]. :param mask: [B, L] bool or None. :returns: [B, L, d_model].
+        """
+        if hidden_states.is_cuda and self.backend in ("auto", "cuda") and _cuda_selective_scan_fn is not None:
+            return self.forward(hidden_states, mask)  # the fused kernel
+        batch, length, _ = hidden_states.shape
+        d_inner, n, k = self.d_inner, self.d_state, self.d_conv
+        if mask is not None and mask.shape != (batch, length):
+            raise ValueError(f"Mamba mask must be [B, L] = {(batch, length)}, got {tuple(mask.shape)}")
+        u, z = F.linear(hidden_states, self.in_proj.weight, self.in_proj.bias).split(d_inner, dim=-1)  # [B, L, D]
+        m = None if mask is None else mask.to(u.dtype).unsqueeze(-1)  # [B, L, 1]
+        if m is not None:
+            u = u * m  # padded tokens enter no conv window
+        window = F.pad(u, (0, 0, k - 1, 0)).unfold(1, k, 1)  # [B, L, D, k]: x_{t-k+1} .. x_t
+        u = (window * self.conv1d.weight[:, 0]).sum(-1)  # depthwise causal conv
+        if self.conv1d.bias is not None:
+            u = u + self.conv1d.bias
+        u = F.silu(u)  # [B, L, D]
+        dt, b_sel, c_sel = torch.split(F.linear(u, self.x_proj.weight), [self.dt_rank, n, n], dim=-1)
+        delta = F.softplus(F.linear(dt, self.dt_proj.weight, self.dt_proj.bias))  # [B, L, D]
+        if m is not None:
+            delta = delta * m  # delta = 0: the state passes a padded step unchanged
+        a_bar = torch.exp(delta.unsqueeze(-1) * -torch.exp(self.A_log.float()))  # [B, L, D, N]
+        h = (delta * u).unsqueeze(-1) * b_sel.unsqueeze(-2)  # [B, L, D, N] = B_bar u, turned into h in place
+        for t in range(1, length):
+            h[:, t].addcmul_(a_bar[:, t], h[:, t - 1])  # h_t = A_bar_t h_{t-1} + B_bar_t u_t
+        y = torch.einsum("bldn,bln->bld", h, c_sel)  # y_t = C_t h_t, [B, L, D]
+        y = torch.addcmul(y, u, self.D) * F.silu(z)  # skip term and SiLU gate
+        out = F.linear(y, self.out_proj.weight, self.out_proj.bias)  # [B, L, d_model]
+        return out if m is None else out * m
 
     def forward(self, hidden_states: Tensor, mask: Optional[Tensor] = None) -> Tensor:
         """:param hidden_states: [B, L, d_model]. :param mask: [B, L] bool, True = valid token (None = all).

@@ -131,13 +131,17 @@ class HybridMoE(nn.Module):
         h = (h.view(-1, e, hs) * dense_w.unsqueeze(-1)).reshape(-1, e * hs)  # weight each expert's hidden units
         return h @ self.shallow_w2.reshape(e * hs, d) + dense_w @ self.shallow_b2  # [T, d]
 
-    def _deep_mean(self, x: Tensor) -> Tensor:
-        """mean_i Deep_i(x): first and last layers as single GEMMs over the stacked experts."""
+    def _deep_mean(self, x: Tensor, batched: bool = True) -> Tensor:
+        """mean_i Deep_i(x): first and last layers as single GEMMs over the stacked experts; ``batched=False``
+        (one deep expert only) runs the hidden layers as plain GEMMs instead of a batched matmul."""
         if self.num_deep == 0:
             return torch.zeros_like(x)
         g, hd, d = self.deep_w_in.shape
         h = F.gelu(F.linear(x, self.deep_w_in.view(g * hd, d), self.deep_b_in.view(-1)))  # [T, G hd]
-        if self.deep_w_hidden.shape[1] > 0:
+        if not batched and g == 1:
+            for layer in range(self.deep_w_hidden.shape[1]):
+                h = F.gelu(torch.addmm(self.deep_b_hidden[0, layer], h, self.deep_w_hidden[0, layer]))  # [T, hd]
+        elif self.deep_w_hidden.shape[1] > 0:
             h = h.view(-1, g, hd).transpose(0, 1)  # [G, T, hd]
             for layer in range(self.deep_w_hidden.shape[1]):
                 h = F.gelu(torch.baddbmm(self.deep_b_hidden[:, layer, None], h, self.deep_w_hidden[:, layer]))
@@ -157,6 +161,23 @@ class HybridMoE(nn.Module):
         if self._dispatch_mode(x, flat.shape[0]) == "dense":
             return self._forward_dense(flat, mask).reshape(x.shape)
         return self._forward_index(flat, mask).reshape(x.shape)
+
+    def forward_inference(self, x: Tensor, mask: Optional[Tensor] = None) -> Tensor:
+        """:meth:`forward` for inference (eval mode, no autograd graph): the same output, without the load
+        statistics (:attr:`last_expert_load` is left as it was) and, with one deep expert, its hidden layers as
+        plain GEMMs. The index dispatch (large token counts on CPU) runs as in :meth:`forward`."""
+        lead = x.shape[:-1]
+        flat = x.reshape(-1, self.d_model)  # [T, d]
+        if mask is not None and mask.shape != lead:
+            raise ValueError(f"HybridMoE mask must have shape {tuple(lead)}, got {tuple(mask.shape)}")
+        if self.training or self._dispatch_mode(x, flat.shape[0]) != "dense":
+            return self.forward(x, mask)
+        top_idx, top_w = self.route(flat)  # [T, k]
+        dense_w = flat.new_zeros(flat.shape[0], self.num_experts).scatter_(1, top_idx, top_w)  # [T, E]
+        out = self._shallow_dense(flat, dense_w) + self._deep_mean(flat, batched=self.num_deep != 1)  # [T, d]
+        if mask is not None:
+            out = out * mask.reshape(-1, 1).to(out.dtype)  # padded tokens: zero output
+        return out.reshape(x.shape)
 
     def _forward_dense(self, flat: Tensor, mask: Optional[Tensor]) -> Tensor:
         """Static shapes: every expert on every token; padded tokens get zero weight and zero output."""

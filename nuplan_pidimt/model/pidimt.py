@@ -19,13 +19,23 @@ by default to honour both, and ``PiDiMT(cfg, condition_on_scene=False)`` gives t
 Invalid decoded agents (``SceneContext.agent_valid`` False: current state unobserved) are masked out of
 self-attention and Mamba, not routed by the MoE, and their outputs are zeroed.
 
-Glossary: B batch, N decoded agents, T future steps, M memory tokens, d width.
+Inference fast path (what the planner's sampler runs; :func:`nuplan_pidimt.inference.sample_plans` with
+``fast=True``): ``encode(batch, fast=True)`` gives a context whose solver steps skip the work that does not
+change across them. :meth:`PiDiMT.prepare_steps` computes the conditioning vector y and every block's adaLN
+modulation (and the final layer's) for all the solver's times at once, one GEMM per block instead of one per
+block and step; the attention biases of the token and memory masks are built once; the blocks run
+:meth:`~nuplan_pidimt.model.dimt.DiMTBlock.forward_inference` (Mamba and MoE inference paths). A step whose
+time was not prepared computes its conditioning as the reference does. The reference path (``fast=False``,
+training, and every call that does not ask) is unchanged; the two give the same outputs to float rounding
+(``tests/test_fast_path.py``).
+
+Glossary: B batch, N decoded agents, T future steps, M memory tokens, d width, S solver times.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Dict, List, Mapping, Optional, Sequence, Union
+from typing import Dict, List, Mapping, Optional, Sequence, Tuple, Union
 
 import torch
 from torch import Tensor, nn
@@ -54,17 +64,27 @@ class SceneContext:
     # Per-block cross-attention keys / values of ``memory`` ([2, B, H, M, hd] or None), filled by encode() so
     # that solver steps do not re-project the memory. Optional: denoise() recomputes them when absent.
     memory_kv: Optional[List[Optional[Tensor]]] = None
+    # Inference fast path (module docstring): denoise() runs the blocks' inference paths, with the attention
+    # biases built once and, for the times PiDiMT.prepare_steps was given, the precomputed conditioning.
+    fast: bool = False
+    # {t: (per-block modulation [B, 3 n d] list, final-layer modulation [B, 2 d])}, filled by prepare_steps
+    step_cache: Optional[Dict[float, Tuple[List[Tensor], Tensor]]] = None
+    token_bias: Optional[Tensor] = None  # [B, 1, 1, N] attention_bias(agent_valid), fast path
+    memory_bias: Optional[Tensor] = None  # [B, 1, 1, M] attention_bias(memory_mask), fast path
 
     def repeat_interleave(self, repeats: int) -> "SceneContext":
-        """Each sample repeated ``repeats`` times along the batch (several samples per scene)."""
+        """Each sample repeated ``repeats`` times along the batch (several samples per scene); prepared
+        conditioning is dropped (call ``prepare_steps`` again)."""
         kv = None
         if self.memory_kv is not None:
             kv = [None if t is None else t.repeat_interleave(repeats, dim=1) for t in self.memory_kv]
+        bias = [None if t is None else t.repeat_interleave(repeats, dim=0) for t in (self.token_bias, self.memory_bias)]
         return SceneContext(memory=self.memory.repeat_interleave(repeats, dim=0),
                             memory_mask=self.memory_mask.repeat_interleave(repeats, dim=0),
                             route=self.route.repeat_interleave(repeats, dim=0),
                             pooled=self.pooled.repeat_interleave(repeats, dim=0),
-                            agent_valid=self.agent_valid.repeat_interleave(repeats, dim=0), memory_kv=kv)
+                            agent_valid=self.agent_valid.repeat_interleave(repeats, dim=0), memory_kv=kv,
+                            fast=self.fast, token_bias=bias[0], memory_bias=bias[1])
 
 
 def current_state(batch: Mapping[str, Tensor], cfg: Union[ModelConfig, FeatureConfig]) -> Tensor:
@@ -135,6 +155,7 @@ class PiDiMT(nn.Module):
         self.final = FinalLayer(d, self.token_dim)
         self.register_buffer("_agent_kind", torch.tensor([0] + [1] * (self.num_agents - 1)), persistent=False)
         self.phnn: Optional[nn.Module] = _build_phnn(cfg)
+        self._compiled_core: Optional[object] = None  # compile_inference(): torch.compile of _blocks_inference
 
     # --- normalisation -----------------------------------------------------------------------------------------
     def set_normalization(self, stats: Mapping[str, Sequence[float]]) -> None:
@@ -145,15 +166,49 @@ class PiDiMT(nn.Module):
         return self.normalizer.stats()
 
     # --- encoder -----------------------------------------------------------------------------------------------
-    def encode(self, batch: Mapping[str, Tensor]) -> SceneContext:
-        """Encode a scene batch in PHYSICAL units (:mod:`nuplan_pidimt.schema`) into a :class:`SceneContext`."""
+    def encode(self, batch: Mapping[str, Tensor], fast: bool = False) -> SceneContext:
+        """Encode a scene batch in PHYSICAL units (:mod:`nuplan_pidimt.schema`) into a :class:`SceneContext`.
+
+        :param fast: a context for the inference fast path (module docstring; use it without autograd): the
+            encoder's inference path (the same encodings) and the attention biases built once.
+        """
         validate_batch(batch, self.cfg.features, require_targets=False)
         norm = self.normalizer.normalize_inputs(batch)
-        memory, memory_mask, route, agent_valid = self.encoder(dict(batch), norm)  # [B, M, d], [B, M], ...
+        memory, memory_mask, route, agent_valid = self.encoder(dict(batch), norm, fast=fast)  # [B, M, d], ...
         pooled = masked_mean(memory, memory_mask, dim=1)  # [B, d]
         memory_kv = [block.precompute_memory(memory) for block in self.blocks]  # once per sample call
-        return SceneContext(memory=memory, memory_mask=memory_mask, route=route, pooled=pooled,
-                            agent_valid=agent_valid[:, :self.num_agents], memory_kv=memory_kv)
+        valid = agent_valid[:, :self.num_agents]
+        ctx = SceneContext(memory=memory, memory_mask=memory_mask, route=route, pooled=pooled, agent_valid=valid,
+                           memory_kv=memory_kv, fast=fast)
+        if fast:
+            ctx.token_bias = attention_bias(valid, memory.dtype)
+            ctx.memory_bias = attention_bias(memory_mask, memory.dtype)
+        return ctx
+
+    def prepare_steps(self, ctx: SceneContext, times: Sequence[float]) -> SceneContext:
+        """Precompute the conditioning of the solver times ``times`` for a fast context (module docstring).
+
+        For every time t (as the solver passes it: a [B] tensor of ``ctx``'s dtype filled with t) the blocks'
+        modulation of y(t) and the final layer's, all times in one GEMM per block. ``denoise`` uses them when its
+        ``t`` is one of these times (every sample the same), and computes its own otherwise.
+
+        :returns: ``ctx`` (modified in place: ``fast`` set, ``step_cache`` filled).
+        """
+        b, d = ctx.route.shape
+        dtype = ctx.route.dtype
+        keys = [float(torch.tensor(float(t), dtype=dtype)) for t in times]  # t as the solver's [B] tensor holds it
+        if not keys:
+            return ctx
+        s = len(keys)
+        t_all = torch.tensor(keys, dtype=dtype, device=ctx.route.device).repeat_interleave(b)  # [S B]
+        y = ctx.route.repeat(s, 1) + self.t_embedder(t_all)  # [S B, d], as condition(): route + t embedding
+        if self.condition_on_scene:
+            y = y + self.scene_proj(ctx.pooled).repeat(s, 1)
+        block_mods = [block.modulation(y).view(s, b, -1) for block in self.blocks]  # [S, B, 3 n d] each
+        final_mods = self.final.adaLN_modulation(y).view(s, b, -1)  # [S, B, 2 d]
+        ctx.fast = True
+        ctx.step_cache = {key: ([m[i] for m in block_mods], final_mods[i]) for i, key in enumerate(keys)}
+        return ctx
 
     # --- denoiser ----------------------------------------------------------------------------------------------
     def condition(self, t: Tensor, ctx: SceneContext) -> Tensor:
@@ -181,6 +236,8 @@ class PiDiMT(nn.Module):
         vf = valid.to(x_t.dtype)
         tokens = self.token_in(x_t.reshape(b, self.num_agents, -1) * vf[..., None])  # [B, N, d]
         tokens = tokens + self.agent_emb(self._agent_kind)[None]  # ego / neighbour embedding
+        if ctx.fast:
+            return self._denoise_inference(tokens, t, ctx, vf).view(x_t.shape)
         y = self.condition(t, ctx)  # [B, d]
         kvs = ctx.memory_kv if ctx.memory_kv is not None else [None] * len(self.blocks)
         if len(kvs) != len(self.blocks):
@@ -193,6 +250,50 @@ class PiDiMT(nn.Module):
                            token_bias=token_bias, memory_bias=memory_bias)  # [B, N, d]
         out = self.final(tokens, y) * vf[..., None]  # [B, N, (1 + T) 4]
         return out.view(x_t.shape)
+
+    def _denoise_inference(self, tokens: Tensor, t: Tensor, ctx: SceneContext, vf: Tensor) -> Tensor:
+        """The blocks and final layer of :meth:`denoise` on a fast context: [B, N, d] tokens -> [B, N, (1 + T) 4]."""
+        cached = None
+        if ctx.step_cache:
+            times = t.tolist()
+            if all(v == times[0] for v in times):
+                cached = ctx.step_cache.get(times[0])
+        if cached is None:  # a time prepare_steps was not given: the reference's conditioning
+            y = self.condition(t, ctx)  # [B, d]
+            block_mods, final_mods = [block.modulation(y) for block in self.blocks], self.final.adaLN_modulation(y)
+        else:
+            block_mods, final_mods = cached
+        kvs = ctx.memory_kv if ctx.memory_kv is not None else [block.precompute_memory(ctx.memory)
+                                                                for block in self.blocks]
+        if len(kvs) != len(self.blocks):
+            raise ValueError(f"denoise: context has {len(kvs)} cached memory projections, model has "
+                             f"{len(self.blocks)} blocks")
+        token_bias = ctx.token_bias if ctx.token_bias is not None else attention_bias(ctx.agent_valid, tokens.dtype)
+        memory_bias = ctx.memory_bias if ctx.memory_bias is not None else attention_bias(ctx.memory_mask,
+                                                                                         tokens.dtype)
+        core = self._compiled_core if self._compiled_core is not None else self._blocks_inference
+        return core(tokens, vf, list(block_mods), final_mods, list(kvs), ctx.agent_valid, token_bias, memory_bias)
+
+    def _blocks_inference(self, tokens: Tensor, vf: Tensor, block_mods: List[Tensor], final_mods: Tensor,
+                          kvs: List[Tensor], agent_valid: Tensor, token_bias: Tensor, memory_bias: Tensor) -> Tensor:
+        """The DiMT blocks and the final layer of one fast step, tensors in, tensor out ([B, N, (1 + T) 4])."""
+        for block, kv, mods in zip(self.blocks, kvs, block_mods):
+            tokens = block.forward_inference(tokens, mods, kv, agent_valid, token_bias, memory_bias)  # [B, N, d]
+        return self.final.forward_modulated(tokens, final_mods) * vf[..., None]  # [B, N, (1 + T) 4]
+
+    def compile_inference(self, enabled: bool = True, **compile_kwargs: object) -> None:
+        """Run the fast path's per-step blocks through ``torch.compile`` (optional; off by default).
+
+        On CPU it fuses the many small operations of a batch-1 step (needs a C++ compiler; the first steps of
+        each new shape compile, tens of seconds). Same function to float rounding (``tests/test_fast_path.py``).
+        ``enabled=False`` goes back to eager. Extra keyword arguments go to ``torch.compile`` (default
+        ``dynamic=False``).
+        """
+        if not enabled:
+            self._compiled_core = None
+            return
+        compile_kwargs.setdefault("dynamic", False)
+        self._compiled_core = torch.compile(self._blocks_inference, **compile_kwargs)
 
     def forward(self, x_t: Tensor, t: Tensor, ctx: SceneContext) -> Tensor:
         """Alias of :meth:`denoise` (``model(x_t, t, ctx)``)."""

@@ -86,11 +86,18 @@ def box_circles(center: Tensor, heading: Tensor, width: Tensor, length: Tensor,
     return center.unsqueeze(-2) + offsets, radius
 
 
+_PRUNE_MIN_PAIRS = 100_000  # circle pairs below which path_bounds pairs them all even with prune (fewer ops)
+
+
 def path_bounds(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_c: Tensor, obs_r: Tensor,
-                obs_valid: Tensor, margin_m: Tensor) -> Tuple[Tensor, Tensor]:
+                obs_valid: Tensor, margin_m: Tensor, prune: bool = True) -> Tuple[Tensor, Tensor]:
     """How far along its path the ego may be at each time, per obstacle (step 2).
 
-    Pairs every obstacle position at time k with every ego pose m of the path (m = 0..F-1, any time).
+    Pairs every obstacle position at time k with every ego pose m of the path (m = 0..F-1, any time). With
+    ``prune`` (default) only the (time, pose, obstacle) triples that a conservative box-level test cannot rule
+    out are paired circle by circle (:func:`_blocking_triples`; a few per cent of them in a crowd), with the
+    same arithmetic on the same values: the same bounds as ``prune=False``, which pairs them all (and which
+    ``prune`` also does below :data:`_PRUNE_MIN_PAIRS` circle pairs, where fewer operations cost less).
 
     :param ego_c: [B, F, Ce, 2] ego circle centres of the path frames. :param ego_r: [B] ego circle radius.
     :param ego_h: [B, F, 2] unit ego heading. :param arc_s: [B, F] arc length of the path frames [m].
@@ -101,6 +108,13 @@ def path_bounds(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_
         plan itself runs into obstacle j, i.e. at some time k its frame k is blocked by the obstacle ahead).
     """
     k = obs_c.shape[1]
+    pairs = obs_c.shape[0] * k * ego_c.shape[1] * ego_c.shape[2] * obs_c.shape[2] * obs_c.shape[3]
+    if prune and pairs > _PRUNE_MIN_PAIRS:
+        allowed = _pruned_allowed(ego_c, ego_r, ego_h, arc_s, obs_c, obs_r, obs_valid, margin_m)  # [B, K, F, J]
+        bound = allowed.amin(dim=2)  # [B, K, J] over path poses
+        frames = torch.arange(1, k + 1, device=obs_c.device)
+        own = allowed[:, torch.arange(k, device=obs_c.device), frames]  # [B, K, J]: obstacle at k vs frame k
+        return bound, (own < arc_s[:, 1:k + 1, None]).any(dim=1)
     # by components (no [..., 2] temporaries): [B, K, F, Ce, J, Co] ego circle - obstacle circle
     dx = ego_c[:, None, :, :, None, None, 0] - obs_c[:, :, None, None, :, :, 0]
     dy = ego_c[:, None, :, :, None, None, 1] - obs_c[:, :, None, None, :, :, 1]
@@ -117,6 +131,61 @@ def path_bounds(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_
     own = allowed[:, torch.arange(k, device=obs_c.device), frames]  # [B, K, J]: obstacle at k vs frame k
     conflict = (own < arc_s[:, 1:k + 1, None]).any(dim=1)  # [B, J]
     return bound, conflict
+
+
+def _blocking_triples(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, obs_c: Tensor, obs_r: Tensor, obs_valid: Tensor,
+                      slack_m: float = 0.05) -> Tensor:
+    """[B, K, F, J] False where no circle pair of path pose m and obstacle j at time k can be blocked in
+    :func:`path_bounds` (obstacle ahead, ``b < r_ego + r_obstacle``), by a test on the boxes' circle rows.
+
+    Every circle centre of a row lies within its half span ``w`` of the row's midpoint, so with ``g`` = ego
+    midpoint - obstacle midpoint and ``W = w_ego + w_obstacle`` a circle pair has ``a >= g . h - W`` and a lateral
+    offset ``b >= |g x h| - W``: a pair can be blocked only if ``g . h < W`` and ``|g x h| < R + W``. ``slack_m``
+    (plus 1e-6 |g|^2 [m]) covers the rounding of ``b^2 = |d|^2 - a^2``, many times over for obstacles within a
+    few hundred metres.
+    """
+    ego_mid = 0.5 * (ego_c[..., 0, :] + ego_c[..., -1, :])  # [B, F, 2]
+    ego_w = 0.5 * (ego_c[..., -1, :] - ego_c[..., 0, :]).norm(dim=-1)  # [B, F]
+    obs_mid = 0.5 * (obs_c[..., 0, :] + obs_c[..., -1, :])  # [B, K, J, 2]
+    obs_w = 0.5 * (obs_c[..., -1, :] - obs_c[..., 0, :]).norm(dim=-1)  # [B, K, J]
+    gx = ego_mid[:, None, :, None, 0] - obs_mid[:, :, None, :, 0]  # [B, K, F, J]
+    gy = ego_mid[:, None, :, None, 1] - obs_mid[:, :, None, :, 1]
+    hx, hy = ego_h[:, None, :, None, 0], ego_h[:, None, :, None, 1]  # [B, 1, F, 1]
+    span = ego_w[:, None, :, None] + obs_w[:, :, None, :]  # [B, K, F, J] W
+    slack = slack_m + 1e-6 * (gx * gx + gy * gy)
+    reach = (ego_r[:, None, None, None] + obs_r[:, None, None, :]) + span + slack
+    return (gx * hx + gy * hy < span + slack) & ((gx * hy - gy * hx).abs() < reach) & obs_valid[:, :, None, :]
+
+
+def _pruned_allowed(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_c: Tensor, obs_r: Tensor,
+                    obs_valid: Tensor, margin_m: Tensor) -> Tensor:
+    """[B, K, F, J] :func:`path_bounds`' allowed arc length per (time, pose, obstacle), +inf where not blocked,
+    computed circle by circle only for the triples :func:`_blocking_triples` keeps (the others have no blocked
+    pair: +inf in the full pairing too), with the full pairing's element arithmetic."""
+    b, k, j, co, _ = obs_c.shape
+    f, ce = ego_c.shape[1], ego_c.shape[2]
+    allowed = torch.full((b * k * f * j,), float("inf"), dtype=ego_c.dtype, device=ego_c.device)
+    idx = _blocking_triples(ego_c, ego_r, ego_h, obs_c, obs_r, obs_valid).view(-1).nonzero().squeeze(1)  # [P]
+    if idx.numel() == 0:
+        return allowed.view(b, k, f, j)
+    ji, rest = idx % j, idx // j
+    mi, rest = rest % f, rest // f
+    ki, bi = rest % k, rest // k
+    pose, obst = bi * f + mi, (bi * k + ki) * j + ji  # rows of [B F] and [B K J]
+    ec = ego_c.reshape(b * f, ce, 2).index_select(0, pose)  # [P, Ce, 2]
+    eh = ego_h.reshape(b * f, 2).index_select(0, pose)  # [P, 2]
+    oc = obs_c.reshape(b * k * j, co, 2).index_select(0, obst)  # [P, Co, 2]
+    dx = ec[:, :, None, 0] - oc[:, None, :, 0]  # [P, Ce, Co]
+    dy = ec[:, :, None, 1] - oc[:, None, :, 1]
+    a = dx * eh[:, None, None, 0] + dy * eh[:, None, None, 1]  # along heading
+    b2 = (dx * dx + dy * dy) - a * a  # lateral offset squared
+    touch = (ego_r.index_select(0, bi) + obs_r.reshape(-1).index_select(0, bi * j + ji))[:, None, None]  # radii sum
+    reach = touch + margin_m.index_select(0, bi)[:, None, None]
+    valid = obs_valid.reshape(-1).index_select(0, obst)[:, None, None]
+    blocked = (a < 0) & (b2 < touch * touch) & valid
+    val = arc_s.reshape(-1).index_select(0, pose)[:, None, None] - (a + torch.sqrt((reach * reach - b2).clamp_min(0.0)))
+    val = torch.where(blocked, val, torch.full_like(val, float("inf"))).amin(dim=(1, 2))  # [P]
+    return allowed.index_copy_(0, idx, val).view(b, k, f, j)
 
 
 def delay_profile(delay: Tensor, times_s: Tensor, exponent: float = 2.0) -> Tensor:
@@ -234,12 +303,14 @@ class CollisionGuidance:
         return circles, radius[:, 0], head
 
     def apply(self, ego_plan: Tensor, batch: Mapping[str, Tensor], neighbours: Optional[Tensor] = None,
-              neighbours_valid: Optional[Tensor] = None) -> Tuple[Tensor, Tensor]:
+              neighbours_valid: Optional[Tensor] = None, fast: bool = True) -> Tuple[Tensor, Tensor]:
         """Delay the ego plan until it clears the obstacles (module docstring, steps 1-4).
 
         :param ego_plan: [B, 1 + T, 4] physical ego plan (x, y, cos, sin; rear axle), frame 0 = current.
         :param batch: the physical scene batch. :param neighbours: [B, N - 1, 1 + T, 4] predicted neighbours
-            (physical, centres) or None. :param neighbours_valid: [B, N - 1] bool.
+            (physical, centres) or None. :param neighbours_valid: [B, N - 1] bool. :param fast: pair poses and
+            obstacles circle by circle only where a box-level test cannot rule a block out (:func:`path_bounds`
+            ``prune``; the same plans as ``fast=False``).
         :returns: (plan [B, 1 + T, 4], delay [B, T] applied [m], >= 0).
         """
         tc = self.num_frames
@@ -283,7 +354,7 @@ class CollisionGuidance:
             if idx.numel() == 0:
                 break
             bound, conflict = path_bounds(ego_c, ego_r, ego_h, arc[:, :tc + 1], obs_c[:, :, idx], obs_r[:, idx],
-                                          obs_valid[:, :, idx], margin)
+                                          obs_valid[:, :, idx], margin, fast)
             if not bool(conflict.any()):
                 break
             bound = torch.where(conflict[:, None, :], bound, torch.full_like(bound, float("inf"))).amin(-1)
