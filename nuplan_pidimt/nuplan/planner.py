@@ -90,7 +90,7 @@ class PiDiMTPlannerConfig:
     # fields over its defaults (on by default; None or enabled: false -> off)
     speed_smoothing: Optional[Dict[str, Any]] = field(default_factory=lambda: {"enabled": True})
     # lateral projection of the final plan onto the route's lanes: CarriagewayConfig fields over its defaults
-    # (None or enabled: false -> off)
+    # (off by default; enabled: true or any field -> on)
     carriageway: Optional[Dict[str, Any]] = None
 
     def __post_init__(self) -> None:

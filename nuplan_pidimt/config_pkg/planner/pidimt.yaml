@@ -25,3 +25,7 @@ pidimt:
     enabled: true             # (nuplan_pidimt.physics.speed_profile): eases braking onsets, kept only where the
                               # collision constraint finds the eased plan clear with 1 s more headway. Fields of
                               # SpeedSmoothingConfig override its defaults; null -> off (README "Results")
+  carriageway: null           # lateral projection of the final plan onto the route's lanes
+                              # (nuplan_pidimt.physics.carriageway): off, as chosen on val (README "The carriageway
+                              # projection"); planner.pidimt.carriageway={enabled:true} turns it on, with the
+                              # fields of CarriagewayConfig over its defaults

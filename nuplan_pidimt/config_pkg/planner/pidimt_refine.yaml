@@ -29,6 +29,7 @@ pidimt_refine:
                              # refine-only baseline's, so the learned ones only add options
   collision_guidance: null   # no collision constraint on the learned plan: the refinement was measured without
   speed_smoothing: null      # no speed smoothing either (measured without; planner=pidimt has it on)
+  carriageway: null          # no carriageway projection: the refinement scores drivable-area compliance itself
   fallback_decel_mps2: 2.0   # [m/s^2] deceleration of the safe fallback trajectory
   smoothing_window: 3        # [steps] moving average of the finite-difference velocities / accelerations
   route_search_depth: 8      # [roadblock edges] route correction BFS limit (off-route start, gaps)
