@@ -44,6 +44,7 @@ EXPECTED = {
     "arterial": dict(arm_deg=(75, 105), width=(3.4, 3.9), lanes=(1, 4), kmh=(40, 90)),
     "curvy": dict(arm_deg=(65, 115), width=(2.9, 3.5), lanes=(1, 2), kmh=(20, 50)),
     "skewed": dict(arm_deg=(45, 135), width=(3.0, 3.8), lanes=(1, 3), kmh=(30, 60)),
+    "junctions": dict(arm_deg=(40, 110), width=(3.1, 3.7), lanes=(1, 2), kmh=(30, 60)),
     "skewed_arterial": dict(arm_deg=(50, 130), width=(3.7, 4.0), lanes=(1, 4), kmh=(50, 110)),
     "twisty_skewed": dict(arm_deg=(40, 140), width=(2.7, 3.0), lanes=(1, 2), kmh=(20, 50)),
 }
@@ -136,9 +137,9 @@ def test_family_geometry_in_range(town):
         if inter.kind not in ("signalised", "tee"):
             continue
         gaps = _arm_gaps_deg(town, inter)
-        assert len(gaps) in (3, 4)
+        assert len(gaps) in ((3, 4, 5) if town.family == "junctions" else (3, 4))
         assert min(gaps) >= lo, (inter.fid, gaps)
-        if len(gaps) == 4:
+        if len(gaps) >= 4:
             assert max(gaps) <= hi, (inter.fid, gaps)
     widths = {round(ln.width_m, 6) for ln in town.lanes.values()}
     assert len(widths) == 1 and exp["width"][0] <= widths.pop() <= exp["width"][1]

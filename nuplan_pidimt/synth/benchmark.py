@@ -24,6 +24,14 @@ The devkit resolves a map by location, so the gen towns live in their own maps r
 points there (for tools reading ``$NUPLAN_MAPS_ROOT`` instead, set it to ``<out>/maps_gen`` for gen). With the
 default families and no gen split the output is byte-identical to the generator before families existed.
 
+Dense traffic (``dense_traffic=F``, ``pidimt synth --dense-traffic F``): a fraction F of the logs (each log decided
+by a hash of the benchmark seed, the split and its index, so the choice does not depend on anything else) is
+simulated with :class:`~nuplan_pidimt.synth.traffic.dense.DenseTraffic` (platoons at 1-2 s headway, braking leads,
+cut-ins, stop-and-go); ``benchmark.json`` then lists them under ``dense_traffic``. Road works (``road_works=F``,
+``--road-works F``) likewise: the ego of a fraction F of the logs meets a lane closed by cones
+(:class:`~nuplan_pidimt.synth.traffic.roadworks.RoadWorks`), listed under ``road_works``. F = 0 (the default) writes
+the same bytes as before.
+
 Each split is filled log by log (one seed per log, derived from the benchmark seed and the split name) until
 every one of the 14 challenge types has ``ceil(size / 14)`` scenarios or the log budget is spent; a log is
 written only if it contributes a scenario. Output is a pure function of the arguments: same seed, same bytes.
@@ -45,11 +53,13 @@ import math
 import os
 import posixpath
 import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Dict, Iterable, List, Optional, Pattern, Sequence, Set, Tuple
 
 from nuplan_pidimt.synth.logdb import make_token, write_log_db
 from nuplan_pidimt.synth.scenarios import LogConfig, simulate_log
+from nuplan_pidimt.synth.traffic.dense import DenseTraffic
+from nuplan_pidimt.synth.traffic.roadworks import RoadWorks
 from nuplan_pidimt.synth.tags import CHALLENGE_TYPES
 
 SPLITS = ("train", "val", "test")
@@ -80,6 +90,8 @@ class SplitResult:
     logs: List[str] = field(default_factory=list)
     scenarios: List[Tuple[str, str, str]] = field(default_factory=list)
     logs_simulated: int = 0
+    dense_logs: List[str] = field(default_factory=list)  # the kept logs simulated with dense traffic
+    road_works_logs: List[str] = field(default_factory=list)  # the kept logs set up with road works
 
     def counts(self) -> Dict[str, int]:
         out = {t: 0 for t in CHALLENGE_TYPES}
@@ -396,11 +408,25 @@ def _simulate_and_write(job: Tuple[int, str, int, int, Optional[str], str, LogCo
     return log_name, tags
 
 
+def log_has(seed: int, split: str, index: int, fraction: float, feature: str) -> bool:
+    """Whether log ``index`` of ``split`` gets an opt-in ``feature`` that a fraction ``fraction`` of the logs get
+    (a hash of the benchmark seed, split, index and feature: independent of everything else)."""
+    if fraction <= 0.0:
+        return False
+    return derive_seed(seed, split, index, feature) / 2.0 ** 63 < fraction
+
+
+def is_dense_log(seed: int, split: str, index: int, fraction: float) -> bool:
+    """Whether log ``index`` of ``split`` gets dense traffic, for a benchmark with ``dense_traffic=fraction``."""
+    return log_has(seed, split, index, fraction, "dense")
+
+
 def _fill_split(split: str, size: Optional[int], num_logs: Optional[int], seed: int, maps, out: "_OutputDir",
                 split_rel: str, log_config: LogConfig, max_logs: int, log_offset: int, pool,
-                map_base: int = 0) -> SplitResult:
+                map_base: int = 0, dense_traffic: float = 0.0, road_works: float = 0.0) -> SplitResult:
     """Simulate logs for one split into ``<out>/<split_rel>`` and keep those that contribute scenarios (on
-    ``maps``, which are the workers' maps ``map_base ..``)."""
+    ``maps``, which are the workers' maps ``map_base ..``); a fraction ``dense_traffic`` of them with dense
+    traffic."""
     res = SplitResult(split)
     quota = None if size is None else int(math.ceil(size / len(CHALLENGE_TYPES)))
     counts = {t: 0 for t in CHALLENGE_TYPES}
@@ -423,9 +449,14 @@ def _fill_split(split: str, size: Optional[int], num_logs: Optional[int], seed: 
         for k, li in enumerate(batch):
             log_name = f"synth_{split}_s{seed}_{li:04d}"
             focus = open_types[k % len(open_types)] if open_types else None
+            cfg = log_config
+            if is_dense_log(seed, split, li, dense_traffic):
+                cfg = replace(cfg, dense=log_config.dense or DenseTraffic())
+            if log_has(seed, split, li, road_works, "road_works"):
+                cfg = replace(cfg, road_works=log_config.road_works or RoadWorks())
             jobs.append((map_base + (li + log_offset) % len(maps), log_name, derive_seed(seed, split, li),
                          START_TIMESTAMP_US + (log_offset + li) * 3_600_000_000, focus,
-                         out.path(f"{split_rel}/{log_name}.db.part"), log_config))
+                         out.path(f"{split_rel}/{log_name}.db.part"), cfg))
         out.claim([f"{split_rel}/{j[1]}{ext}" for j in jobs for ext in (".db.part", ".db")])
         outputs = list(pool.map(_simulate_and_write, jobs)) if pool is not None else \
             [_simulate_and_write(j) for j in jobs]
@@ -454,6 +485,10 @@ def _fill_split(split: str, size: Optional[int], num_logs: Optional[int], seed: 
             os.replace(part, out.path(f"{split_rel}/{log_name}.db"))
             kept.append(f"{split_rel}/{log_name}.db")
             res.logs.append(log_name)
+            if job[6].dense is not None:
+                res.dense_logs.append(log_name)
+            if job[6].road_works is not None:
+                res.road_works_logs.append(log_name)
             for tag in chosen:
                 res.scenarios.append((log_name, make_token(log_name, "lidar_pc", tag.frame).hex(), tag.type))
         out.done(kept)
@@ -482,7 +517,8 @@ def generate_benchmark(out_dir: str, seed: int = 0, split_sizes: Optional[Dict[s
                        logs: Optional[int] = None, log_config: Optional[LogConfig] = None,
                        max_logs_per_split: int = 400, write_map_files: bool = True,
                        workers: Optional[int] = None, families: Optional[Sequence[str]] = None,
-                       gen_families: Optional[Sequence[str]] = None, force: bool = False) -> Dict[str, SplitResult]:
+                       gen_families: Optional[Sequence[str]] = None, force: bool = False,
+                       dense_traffic: float = 0.0, road_works: float = 0.0) -> Dict[str, SplitResult]:
     """Write the whole benchmark into ``out_dir``, replacing what an earlier run wrote there (see the module
     docstring: files this generator did not write are never deleted or overwritten).
 
@@ -495,6 +531,10 @@ def generate_benchmark(out_dir: str, seed: int = 0, split_sizes: Optional[Dict[s
     :param max_logs_per_split: log budget when filling ``split_sizes``.
     :param workers: processes simulating logs (default: up to 2 of the CPUs); the output does not depend on it.
     :param force: write although ``out_dir`` holds files this generator did not write (they are left alone).
+    :param dense_traffic: fraction of the logs (of every split written) simulated with dense traffic (see the
+        module docstring); 0 writes what the generator always wrote.
+    :param road_works: fraction of the logs whose ego meets a lane closed by road works (see the module docstring);
+        0 writes what the generator always wrote.
     :return: split name -> :class:`SplitResult`.
     :raises ValueError: on an unknown split name, a negative size or seed, or when no split has a size > 0.
     :raises OutputDirError: before anything is written, when ``out_dir`` holds files this generator did not write
@@ -507,6 +547,10 @@ def generate_benchmark(out_dir: str, seed: int = 0, split_sizes: Optional[Dict[s
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     if logs is not None and logs < 1:
         raise ValueError(f"logs must be >= 1, got {logs}")
+    for name, value in (("dense_traffic", dense_traffic), ("road_works", road_works)):
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= float(value) <= 1.0:
+            raise ValueError(f"{name} must be a fraction in [0, 1], got {value!r}")
+    dense_traffic, road_works = float(dense_traffic), float(road_works)
     fams = check_families(DEFAULT_FAMILIES if families is None else families, held_out=False)
     gen_fams = check_families(GEN_FAMILIES if gen_families is None else gen_families, held_out=True)
     with_gen = GEN_SPLIT in to_write
@@ -560,7 +604,8 @@ def generate_benchmark(out_dir: str, seed: int = 0, split_sizes: Optional[Dict[s
     else:
         _init_worker(all_maps)
     try:
-        _run_splits(out, to_write, sizes, logs, seed, maps, cfg, max_logs_per_split, pool, results, gen_maps)
+        _run_splits(out, to_write, sizes, logs, seed, maps, cfg, max_logs_per_split, pool, results, gen_maps,
+                    dense_traffic, road_works)
     finally:
         if pool is not None:
             pool.shutdown()
@@ -570,6 +615,14 @@ def generate_benchmark(out_dir: str, seed: int = 0, split_sizes: Optional[Dict[s
         if with_gen:
             families_info["gen_families"] = list(gen_fams)
             families_info["maps"]["gen"] = {m.location: _family_of(m, gen_fams) for m in gen_maps}
+    if dense_traffic > 0.0:  # absent otherwise (the default file stays as it was)
+        families_info = dict(families_info or {})
+        families_info["dense_traffic"] = {"fraction": dense_traffic,
+                                          "logs": {name: r.dense_logs for name, r in results.items()}}
+    if road_works > 0.0:
+        families_info = dict(families_info or {})
+        families_info["road_works"] = {"fraction": road_works,
+                                       "logs": {name: r.road_works_logs for name, r in results.items()}}
     _write_summary(out, seed, results, families_info)
     out.flush(complete=True)
     return results
@@ -594,14 +647,15 @@ def _family_of(m, families: Sequence[str]) -> str:
 
 
 def _run_splits(out: _OutputDir, to_write, sizes, logs, seed, maps, cfg, max_logs_per_split, pool, results,
-                gen_maps=()) -> None:
+                gen_maps=(), dense_traffic: float = 0.0, road_works: float = 0.0) -> None:
     offset = 0
     for split in to_write:
         split_rel = f"{DATA_SUBDIR.replace(os.sep, '/')}/{split}"
         out.claim(dirs=[split_rel])
         split_maps, base = (gen_maps, len(maps)) if split == GEN_SPLIT else (maps, 0)
         res = _fill_split(split, None if logs is not None else int(sizes[split]), logs, seed, split_maps, out,
-                          split_rel, cfg, max_logs_per_split, offset, pool, map_base=base)
+                          split_rel, cfg, max_logs_per_split, offset, pool, map_base=base,
+                          dense_traffic=dense_traffic, road_works=road_works)
         offset += res.logs_simulated
         results[split] = res
         files = [f"config/scenario_filter/synth_{split}.yaml", f"config/scenario_builder/synth_{split}.yaml"]

@@ -7,6 +7,9 @@ Example::
     pidimt synth --out /data/synth_div --seed 5 --families grid,arterial,curvy,skewed \\
         --split-sizes train=300,val=0,test=0
     pidimt synth --out /data/synth --split-sizes train=56,val=42,test=42,gen=42   # or: --gen-size 42
+    # dense traffic (platoons at 1-2 s headway, braking leads, cut-ins, stop-and-go) in half of the logs:
+    pidimt synth --out /data/synth_dense --seed 7 --families arterial,junctions,curvy,skewed --dense-traffic 0.5 \\
+        --road-works 0.15 --split-sizes train=300,val=0,test=0
     export NUPLAN_DATA_ROOT=/data/synth NUPLAN_MAPS_ROOT=/data/synth/maps NUPLAN_DATA_STORE=local
     python nuplan/planning/script/run_simulation.py +simulation=closed_loop_nonreactive_agents \\
         planner=idm_planner worker=sequential \\
@@ -75,6 +78,12 @@ def main(argv: Optional[List[str]] = None) -> int:
                              f"k-th, cyclically; default {','.join(DEFAULT_FAMILIES)}). Families: {families_help}")
     parser.add_argument("--gen-families", default=",".join(GEN_FAMILIES),
                         help=f"held-out families of the gen towns (default {','.join(GEN_FAMILIES)})")
+    parser.add_argument("--dense-traffic", type=float, default=0.0, metavar="FRACTION",
+                        help="fraction of the logs simulated with dense traffic: platoons at 1-2 s headway, braking "
+                             "leads, cut-ins, stop-and-go (default 0: the logs as always)")
+    parser.add_argument("--road-works", type=float, default=0.0, metavar="FRACTION",
+                        help="fraction of the logs whose ego meets a lane closed by road works (cones) and has to "
+                             "change lanes (default 0)")
     parser.add_argument("--force", action="store_true",
                         help="write although OUT holds files pidimt synth did not write: they are left as they "
                              "are (one where pidimt synth has to write is refused all the same); only its own "
@@ -91,6 +100,9 @@ def main(argv: Optional[List[str]] = None) -> int:
                 raise ValueError(f"--gen-size must be >= 0, got {args.gen_size}")
             sizes = dict(DEFAULT_SPLIT_SIZES if sizes is None else sizes)
             sizes[GEN_SPLIT] = args.gen_size
+        for flag, value in (("--dense-traffic", args.dense_traffic), ("--road-works", args.road_works)):
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"{flag} must be a fraction in [0, 1], got {value}")
         families = check_families([f.strip() for f in args.families.split(",") if f.strip()], held_out=False)
         gen_families = check_families([f.strip() for f in args.gen_families.split(",") if f.strip()],
                                       held_out=True)
@@ -104,7 +116,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     t0 = time.perf_counter()
     try:
         results = generate_benchmark(args.out, seed=args.seed, split_sizes=sizes, logs=args.logs,
-                                     families=families, gen_families=gen_families, force=args.force)
+                                     families=families, gen_families=gen_families, force=args.force,
+                                     dense_traffic=args.dense_traffic, road_works=args.road_works)
     except OutputDirError as err:
         print(f"pidimt synth: {err}", file=sys.stderr)
         return 2
@@ -120,8 +133,10 @@ def main(argv: Optional[List[str]] = None) -> int:
     for name, res in results.items():
         counts = res.counts()
         covered = sum(1 for c in counts.values() if c > 0)
+        dense = f", {len(res.dense_logs)} with dense traffic" if args.dense_traffic > 0 else ""
+        dense += f", {len(res.road_works_logs)} with road works" if args.road_works > 0 else ""
         print(f"{name}: {len(res.scenarios)} scenarios from {len(res.logs)} logs "
-              f"({res.logs_simulated} simulated), {covered}/{len(counts)} types")
+              f"({res.logs_simulated} simulated{dense}), {covered}/{len(counts)} types")
         if not res.scenarios:
             empty.append(name)
     if empty:

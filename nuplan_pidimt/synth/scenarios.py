@@ -7,11 +7,15 @@ Log layout (so that every tagged scenario is loadable by the devkit): the log ha
 equal length; the devkit only starts scenarios in scenes ranked >= 3 and < count - 1, and a tagged scenario
 spans [tag - 3 s, tag + 12 s] - tags are kept only where >= 2 s of history precede and >= 8 s of future follow
 the scenario, and where the scenario window is collision-free for the ego.
+
+Dense traffic (platoons at 1-2 s headway, braking leads, cut-ins, stop-and-go; :mod:`nuplan_pidimt.synth.traffic.dense`)
+and road works closing a lane on the ego's way (:mod:`nuplan_pidimt.synth.traffic.roadworks`) are opt-in:
+``LogConfig(dense=DenseTraffic(), road_works=RoadWorks())``. Without them a log is what it always was, byte for byte.
 """
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
@@ -22,8 +26,10 @@ from shapely.ops import unary_union
 from nuplan_pidimt.synth import tags as tagging
 from nuplan_pidimt.synth.logdb import FRAME_DT_S, EgoLog, LogData, SceneSpec, TagSpec, TrackLog
 from nuplan_pidimt.synth.map_model import TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, SpawnPoint, SynthMap
+from nuplan_pidimt.synth.traffic.dense import DenseInfo, DenseTraffic, add_dense_traffic, cut_in_entry, dense_spawns
 from nuplan_pidimt.synth.traffic.lights import light_schedule
 from nuplan_pidimt.synth.traffic.planning import plan_length_m, plan_route
+from nuplan_pidimt.synth.traffic.roadworks import Closure, RoadWorks, choose_closure, works_objects
 from nuplan_pidimt.synth.traffic.world import DT_S as SIM_DT_S
 from nuplan_pidimt.synth.traffic.world import FRAMES_PER_STEP, map_cache
 from nuplan_pidimt.synth.traffic.world import (EGO_HEIGHT_M, EGO_LENGTH_M, EGO_REAR_AXLE_TO_CENTER_M, EGO_WIDTH_M,
@@ -54,6 +60,8 @@ class LogConfig:
     static_objects: Tuple[int, int] = (2, 6)
     lead_vehicles_on_route: Tuple[int, int] = (0, 3)
     tag_spacing_s: float = 4.0  # [s] minimal spacing of two tags of one type
+    dense: Optional[DenseTraffic] = None  # dense traffic (platoons, braking leads, cut-ins); None: as always
+    road_works: Optional[RoadWorks] = None  # a lane closed by road works on the ego's way; None: as always
 
     def __post_init__(self) -> None:
         if self.num_scenes < 5:
@@ -65,6 +73,10 @@ class LogConfig:
                              f"margins, got {self.duration_s}")
         if self.warmup_s < 0:
             raise ValueError(f"LogConfig.warmup_s must be >= 0, got {self.warmup_s}")
+        if self.dense is not None and not isinstance(self.dense, DenseTraffic):
+            raise ValueError(f"LogConfig.dense must be a DenseTraffic or None, got {type(self.dense).__name__}")
+        if self.road_works is not None and not isinstance(self.road_works, RoadWorks):
+            raise ValueError(f"LogConfig.road_works must be a RoadWorks or None, got {type(self.road_works).__name__}")
 
 
 @dataclass
@@ -88,6 +100,10 @@ class SimRecord:
     collisions: np.ndarray  # (N,) bool: ego footprint overlaps another object
     track_of_vehicle: List[int]  # vehicle index -> index into LogData.tracks
     track_of_ped: List[int]
+    dense: Optional[DenseInfo] = None  # what dense traffic placed (vehicle indices), when the log has it
+    # (frame the change began, vehicle index, gap left in front of the ego [m], ego speed [m/s]) of every cut-in
+    cut_ins: List[Tuple[int, int, float, float]] = field(default_factory=list)
+    road_works: Optional[Closure] = None  # the lane closed by road works, when the log has them
 
 
 def _uniform(rng: np.random.Generator, lo: float, hi: float) -> float:
@@ -141,9 +157,10 @@ def simulate_log(m: SynthMap, log_name: str, seed: int, config: LogConfig = LogC
     n_total = n_warm + n_rec
     lights = light_schedule(m, n_total, FRAME_DT_S, rng)
     world = World(m, rng, lights, n_warm)
+    world.strict_leaders = config.dense is not None or config.road_works is not None
     light_conns = set(lights)
     world.replanner = lambda fid: plan_route(m, fid, 0.0, 500.0, rng, light_conns, p_voluntary_change=0.0,
-                                             p_needed_change=0.0)[0]
+                                             p_needed_change=0.0, blocked=world.blocked or None)[0]
 
     # 1. the ego: a long route from a random spawn point, biased to include turns and lane changes
     ego_params = DriverParams(speed_factor=float(rng.uniform(0.85, 0.95)), a_max_mps2=float(rng.uniform(1.1, 1.5)),
@@ -151,6 +168,14 @@ def simulate_log(m: SynthMap, log_name: str, seed: int, config: LogConfig = LogC
                               headway_s=float(rng.uniform(1.4, 1.8)), min_gap_m=3.0, jerk_max_mps3=2.0,
                               jerk_emergency_mps3=3.5)  # the devkit's comfort bound: |lon jerk| <= 4.13
     need_m = 16.0 * (config.duration_s + config.warmup_s) + 60.0
+    dense = config.dense
+    want_cut_in = False
+    cut_lane = None
+    if dense is not None:
+        # fast roads need longer plans (the ego must not reach the end of its plan inside the log)
+        top_mps = max(lane.speed_limit_mps for lane in m.lanes.values())
+        need_m = max(16.0, 0.95 * top_mps) * (config.duration_s + config.warmup_s) + 60.0
+        want_cut_in = bool(rng.random() < dense.cut_in_prob)
     turn_weights = {TURN_STRAIGHT: 1.0, TURN_LEFT: 1.0, TURN_RIGHT: 1.0}
     if focus == "starting_left_turn":
         turn_weights = {TURN_STRAIGHT: 0.3, TURN_LEFT: 3.0, TURN_RIGHT: 0.3}
@@ -159,6 +184,7 @@ def simulate_log(m: SynthMap, log_name: str, seed: int, config: LogConfig = LogC
     elif focus == "starting_straight_traffic_light_intersection_traversal":
         turn_weights = {TURN_STRAIGHT: 4.0, TURN_LEFT: 0.3, TURN_RIGHT: 0.3}
     p_change = 1.0 if focus == "changing_lane" else 0.35
+    p_needed = 0.7
     spawns = list(m.spawn_points)
     forced: Dict[int, int] = {}
     target_conn = None
@@ -178,11 +204,38 @@ def simulate_log(m: SynthMap, log_name: str, seed: int, config: LogConfig = LogC
         sp0, forced = _start_before(m, m.lane_connectors[target_conn], _uniform(rng, 110.0, 170.0))
         spawns = [sp0]
         p_change = 0.0
+    elif dense is not None:
+        spawns, fast = dense_spawns(m, spawns, rng, dense)
+        if (fast or want_cut_in) and focus not in ("starting_left_turn", "starting_right_turn"):
+            turn_weights = dict(zip((TURN_STRAIGHT, TURN_LEFT, TURN_RIGHT), dense.fast_turn_weights))
+        entry = cut_in_entry(m, rng, dense, fast) if want_cut_in else None
+        if entry is not None:
+            cut_lane = m.lane_connectors[entry].entry_lane_fid
+            # start so that the ego enters a long lane with a lane beside it early in the recording
+            conn = m.lane_connectors[entry]
+            v_est = 0.85 * m.lanes[conn.entry_lane_fid].speed_limit_mps
+            back = v_est * (config.warmup_s + _uniform(rng, *dense.cut_in_arrival_s))
+            sp0, forced = _start_before(m, conn, back)
+            spawns = [sp0]
+        if want_cut_in:
+            p_change = p_needed = 0.0  # the ego keeps its lane, so that the cut-in finds it there
+    closure = None
+    if config.road_works is not None and target_conn is None:
+        closure = choose_closure(m, rng, config.road_works)
+        if closure is not None:
+            # start so that the ego enters the lane with the road works early in the recording
+            conn = m.lane_connectors[closure.entry_fid]
+            back = 0.85 * m.lanes[closure.lane_fid].speed_limit_mps * (
+                config.warmup_s + _uniform(rng, *config.road_works.arrival_s))
+            sp0, forced = _start_before(m, conn, back)
+            spawns = [sp0]
+            world.blocked[closure.lane_fid] = (closure.start_m, closure.end_m)
     best = None
     for _ in range(12):
         sp = spawns[int(rng.integers(len(spawns)))]
         legs, cstart = plan_route(m, sp.lane_fid, sp.s_m, need_m, rng, light_conns, turn_weights=turn_weights,
-                                  p_voluntary_change=p_change, p_needed_change=0.7, forced_next=forced)
+                                  p_voluntary_change=p_change, p_needed_change=p_needed, forced_next=forced,
+                                  avoid_revisits=dense is not None, blocked=world.blocked or None)
         length = plan_length_m(m, legs, sp.s_m)
         if best is None or length > best[0]:
             best = (length, sp, legs, cstart)
@@ -201,14 +254,30 @@ def simulate_log(m: SynthMap, log_name: str, seed: int, config: LogConfig = LogC
     lane_len = np.array([m.lanes[f].length_m for f in lane_fids])
     density = config.vehicle_density_per_km * (2.2 if focus in ("near_multiple_vehicles", "stationary_in_traffic")
                                                else 1.0)
-    n_init = int(rng.poisson(density * lane_len.sum() / 1000.0))
+    fill_fids, fill_len = lane_fids, lane_len
+    if dense is not None:
+        density *= dense.density_factor
+        # only where traffic is simulated from the start (farther vehicles are switched off at once)
+        here = Point(*ego.pose()[:2]).buffer(config.traffic_radius_m + 50.0)
+        fill_fids = [f for f in lane_fids if here.intersects(LineString(m.lanes[f].baseline))]
+        fill_len = np.array([m.lanes[f].length_m for f in fill_fids])
+    n_init = int(rng.poisson(density * fill_len.sum() / 1000.0))
     placed: List[Tuple[float, float]] = [(ego.pose()[0], ego.pose()[1])]
 
     def try_add_vehicle(lane_fid: int, s_m: float, bicycle: bool = False, live: bool = False,
-                        long_vehicle: Optional[bool] = None, min_sep_m: float = 18.0) -> bool:
+                        long_vehicle: Optional[bool] = None, min_sep_m: float = 18.0,
+                        dims: Optional[Tuple[float, float, float, bool]] = None, v_mps: Optional[float] = None,
+                        tune=None, forced: Optional[Dict[int, int]] = None, legs=None,
+                        change_start: Optional[Dict[int, float]] = None) -> Optional[SimVehicle]:
+        """Add a vehicle at ``s_m`` on ``lane_fid`` (None where it does not fit). The keywords after
+        ``min_sep_m`` (dense traffic) fix its size, speed, driver (``tune(params) -> params``), route choices or
+        whole plan; left out, everything is drawn as always."""
         lane = m.lanes[lane_fid]
         if s_m < 1.0 or s_m > lane.length_m - 3.0:
-            return False
+            return None
+        works = world.blocked.get(lane_fid) if world.blocked else None
+        if works is not None and works[0] - 10.0 <= s_m <= works[1] + 3.0:
+            return None  # not in the road works
         base = lane.baseline
         seg = np.linalg.norm(np.diff(base, axis=0), axis=1)
         cs = np.concatenate([[0.0], np.cumsum(seg)])
@@ -217,26 +286,44 @@ def simulate_log(m: SynthMap, log_name: str, seed: int, config: LogConfig = LogC
         if not live:
             for px, py in placed:
                 if (px - x) ** 2 + (py - y) ** 2 < min_sep_m ** 2:
-                    return False
+                    return None
         if bicycle:
             length, width, height, long_v = 1.8, 0.65, 1.7, False
+        elif dims is not None:
+            length, width, height, long_v = dims
         else:
             prob = config.long_vehicle_prob if long_vehicle is None else float(long_vehicle)
             length, width, height, long_v = _car_dims(rng, prob)
         params = _npc_params(rng, long_v, bicycle)
-        vlegs, vcs = plan_route(m, lane_fid, s_m, 450.0, rng, light_conns,
-                                p_voluntary_change=0.0 if bicycle else 0.08, p_needed_change=0.5)
+        if tune is not None:
+            params = tune(params)
+        if legs is None:
+            vlegs, vcs = plan_route(m, lane_fid, s_m, 450.0, rng, light_conns,
+                                    p_voluntary_change=0.0 if bicycle else 0.08, p_needed_change=0.5,
+                                    forced_next=forced, blocked=world.blocked or None)
+        else:
+            vlegs, vcs = legs, dict(change_start or {})
+        v0 = float(rng.uniform(0.4, 0.8)) * lane.speed_limit_mps * params.speed_factor if v_mps is None else v_mps
         veh = SimVehicle(world, len(world.vehicles), "bicycle" if bicycle else "vehicle", length, width, height,
-                         vlegs, s_m, v_mps=float(rng.uniform(0.4, 0.8)) * lane.speed_limit_mps *
-                         params.speed_factor, params=params, change_start_lane_s=vcs)
+                         vlegs, s_m, v_mps=v0, params=params, change_start_lane_s=vcs)
         world.vehicles.append(veh)
         placed.append((x, y))
-        return True
+        return veh
+
+    dense_info = None
+    if dense is not None:
+        # platoons around the ego, a cut-in, braking leads and stop-and-go (instead of the few leads below)
+        dense_info = add_dense_traffic(m, world, ego, legs, sp, rng, dense, try_add_vehicle,
+                                       lambda: _car_dims(rng, config.long_vehicle_prob), light_conns,
+                                       config.warmup_s, config.duration_s, want_cut_in, cut_lane)
+    n_dense = len(world.vehicles) - 1
 
     # leads on the ego's route
     n_leads = int(rng.integers(config.lead_vehicles_on_route[0], config.lead_vehicles_on_route[1] + 1))
     if focus in ("following_lane_with_lead", "stopping_with_lead", "behind_long_vehicle"):
         n_leads = max(n_leads, 2)
+    if dense is not None:
+        n_leads = 0  # the platoon ahead leads
     route_lanes = [f for leg in legs for f in leg.fids if f in m.lanes]
     for k in range(n_leads):
         if len(route_lanes) < 2:
@@ -249,16 +336,18 @@ def simulate_log(m: SynthMap, log_name: str, seed: int, config: LogConfig = LogC
         try_add_vehicle(f, s0, long_vehicle=True if (k == 0 and focus == "behind_long_vehicle") else None,
                         min_sep_m=12.0)
     attempts = 0
-    while len(world.vehicles) < n_init + 1 + n_leads and attempts < 6 * (n_init + 1):
+    while len(world.vehicles) < n_init + 1 + n_leads + n_dense and attempts < 6 * (n_init + 1):
         attempts += 1
-        f = lane_fids[int(rng.choice(len(lane_fids), p=lane_len / lane_len.sum()))]
+        f = fill_fids[int(rng.choice(len(fill_fids), p=fill_len / fill_len.sum()))]
         bike = rng.random() < config.bicycle_prob and m.adjacent_lanes(f)[1] is None
+        if dense_info is not None and f in dense_info.lanes:
+            continue  # the platoons keep their gaps
         try_add_vehicle(f, _uniform(rng, 2.0, m.lanes[f].length_m - 4.0), bicycle=bike)
     entry_lanes = [f for f in lane_fids if not m.lanes[f].predecessor_fids]
     if not entry_lanes:
         # closed road network: feed traffic in at lanes on the edge of the simulated area
-        entry_lanes = [f for f in lane_fids
-                       if not near_route.buffer(-20.0).contains(LineString(m.lanes[f].baseline[:2]))]
+        inner = prep(near_route.buffer(-20.0))
+        entry_lanes = [f for f in lane_fids if not inner.contains(LineString(m.lanes[f].baseline[:2]))]
 
     # 3. pedestrians on crosswalks
     for cw_fid in sorted(m.crosswalks):
@@ -314,9 +403,14 @@ def simulate_log(m: SynthMap, log_name: str, seed: int, config: LogConfig = LogC
         statics.append(_static_track(cat, size[0], size[1], size[2], xy[0], xy[1], yaw, n_rec))
         n_static -= 1
 
+    if closure is not None:  # the road works' cones and barrier
+        for cat, (length, width, height), x, y, yaw in works_objects(m, closure, config.road_works):
+            statics.append(_static_track(cat, length, width, height, x, y, yaw, n_rec))
+
     # 5. simulate (0.1 s steps, two 20 Hz frames per step)
     rec = _Recorder(world, n_rec)
-    entry_next = {f: float(rng.exponential(1.0 / config.inflow_rate_hz)) for f in entry_lanes}
+    inflow_hz = config.inflow_rate_hz * (dense.inflow_factor if dense is not None else 1.0)
+    entry_next = {f: float(rng.exponential(1.0 / inflow_hz)) for f in entry_lanes}
     for k in range(n_total // FRAMES_PER_STEP):
         t = k * SIM_DT_S
         decisions = world.step(t)
@@ -334,11 +428,16 @@ def simulate_log(m: SynthMap, log_name: str, seed: int, config: LogConfig = LogC
             rec.capture(f_end, decisions, mid=False)
         for f in entry_lanes:
             if t >= entry_next[f]:
-                entry_next[f] = t + float(rng.exponential(1.0 / config.inflow_rate_hz))
+                entry_next[f] = t + float(rng.exponential(1.0 / inflow_hz))
                 if not any(veh.active and fid == f and ls < 35.0 for veh in world.vehicles
                            for fid, ls in veh.occupancy()):
                     try_add_vehicle(f, 2.0, live=True)
     log, record = rec.finish(m, log_name, statics, legs, start_timestamp_us, config)
+    record.road_works = closure
+    if dense_info is not None:
+        record.dense = dense_info
+        for t_s, idx, gap_m, v_mps in world.cut_ins:
+            record.cut_ins.append((int(round(t_s / FRAME_DT_S)) - world.warmup_frames, idx, gap_m, v_mps))
     tags = tagging.find_tags(log, record, m, config)
     log.tags = tags
     return log, record, tags

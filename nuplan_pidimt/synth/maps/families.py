@@ -29,8 +29,9 @@ Left-hand traffic: ``TownConfig(drive_on_left=True)`` mirrors the finished town 
 off by default for every city, Singapore included.
 
 World families (:data:`FAMILIES`, see ``docs/synth_families.md``): named range sets (``grid`` = ``TownConfig()``,
-``arterial``, ``curvy``, ``skewed`` for training; ``skewed_arterial``, ``twisty_skewed`` held out for the ``gen``
-split) that switch on the opt-in knobs: sheared / rotated lattices, 3-leg junctions, bends, wide fast roads. The
+``arterial``, ``curvy``, ``skewed``, ``junctions`` for training; ``skewed_arterial``, ``twisty_skewed`` held out for
+the ``gen`` split) that switch on the opt-in knobs: sheared / rotated lattices, 3-leg junctions, 5-leg junctions
+(a diagonal road across a lattice cell), offset (staggered) T-junction pairs, bends, wide fast roads. The
 knobs' defaults draw nothing from the generator, so ``TownConfig()`` towns are unchanged, byte for byte.
 """
 from __future__ import annotations
@@ -91,6 +92,14 @@ class TownConfig:
     # Add connectors until every lane is reachable from every other (roads of >= 3 lanes can leave a lane index
     # that only straight movements enter); the grid family's towns are connected without it.
     connect_lane_graph: bool = False
+    # 5-leg junctions: a diagonal road across a lattice cell whose two diagonal corners are inner junctions, drawn
+    # with this chance per such cell (each junction takes at most one); its arms bisect the lattice arms beside it.
+    five_leg_prob: float = 0.0
+    # Offset (staggered) junctions: an inner 4-way junction is split, with this chance, into two T-junctions
+    # ``stagger_offset_m`` apart (centre to centre) along one lattice axis, joined by a short link road; the side
+    # roads leave on opposite sides (stop signs on them, the through road is the major road).
+    stagger_prob: float = 0.0
+    stagger_offset_m: Tuple[float, float] = (55.0, 85.0)
 
     def __post_init__(self) -> None:
         if self.nx < 3 or self.ny < 3:
@@ -112,6 +121,14 @@ class TownConfig:
             raise ValueError("TownConfig.bend_modes must be >= 1 and bend_prob in [0, 1]")
         if self.bend_amplitude_m[0] > self.bend_amplitude_m[1] or self.bend_min_radius_m < 10.0:
             raise ValueError("TownConfig.bend_amplitude_m must be increasing and bend_min_radius_m >= 10 m")
+        if not (0.0 <= self.five_leg_prob <= 1.0 and 0.0 <= self.stagger_prob <= 1.0):
+            raise ValueError(f"TownConfig.five_leg_prob and stagger_prob must lie in [0, 1], got "
+                             f"{self.five_leg_prob}, {self.stagger_prob}")
+        if not 45.0 <= self.stagger_offset_m[0] <= self.stagger_offset_m[1]:
+            raise ValueError(f"TownConfig.stagger_offset_m must be an increasing range >= 45 m (two junctions and a "
+                             f"link road), got {self.stagger_offset_m}")
+        if self.drop_inner_edge_prob > 0.0 and (self.five_leg_prob > 0.0 or self.stagger_prob > 0.0):
+            raise ValueError("TownConfig.drop_inner_edge_prob cannot be combined with five_leg_prob / stagger_prob")
 
     @property
     def lattice_is_default(self) -> bool:
@@ -119,6 +136,7 @@ class TownConfig:
         return self.shear_deg == ((90.0, 90.0),) and self.rotation_deg == (0.0, 0.0)
 
 
+FIVE_LEG_MIN_GAP_DEG = 43.0  # [deg] arms of a 5-leg junction are at least this far apart (the diagonal bisects)
 # Road surfaces of the two directions overlap by this much across the centre line [m], so that resampled
 # edges leave no slivers in the drivable-area union.
 _OVERLAP_M = 0.1
@@ -162,6 +180,7 @@ class _Edge:
     fwd: _DirSpec = field(default_factory=lambda: _DirSpec([1]))
     bwd: _DirSpec = field(default_factory=lambda: _DirSpec([1]))
     centerline: Optional[np.ndarray] = None
+    link: bool = False  # the short road between the two T-junctions of an offset junction
     # results: per direction, list of sections: list of lane fids (by index) and the roadblock fid
     sections: Dict[str, List[Tuple[int, List[int]]]] = field(default_factory=dict)
     surface_fids: List[int] = field(default_factory=list)  # its road segments
@@ -459,16 +478,65 @@ def _layout(cfg: TownConfig, rng: np.random.Generator, origin: np.ndarray
         edges.append(e)
 
     jit = math.radians(cfg.arm_jitter_deg)
+    # Opt-in junction shapes (nothing is drawn unless asked for): diagonals (5-leg) and offset junctions.
+    diagonals = _draw_diagonals(cfg, rng, grid) if cfg.five_leg_prob > 0.0 else []
+    stagger = _draw_staggers(cfg, rng, grid, nodes, ax, ay, {n for d in diagonals for n in d}) \
+        if cfg.stagger_prob > 0.0 else {}
     dropped = _dropped_inner_edges(cfg, rng, grid) if cfg.drop_inner_edge_prob > 0.0 else set()
+    minor_edges: Dict[int, int] = {}  # node of an offset junction -> its side road (the T's stem)
+
+    def end(node: int, toward: Tuple[int, int]) -> int:
+        """The node an edge leaving ``node`` in lattice direction ``toward`` starts at (an offset junction's half)."""
+        if node not in stagger:
+            return node
+        axis, a_node, b_node, a_minor = stagger[node]
+        along = toward[0] if axis == 0 else toward[1]
+        if along != 0:
+            return b_node if along > 0 else a_node
+        minor = toward[1] if axis == 0 else toward[0]
+        return a_node if minor == a_minor else b_node
+
     for (i, j), na in sorted(grid.items()):
         for di, dj in ((1, 0), (0, 1)):
             nb = grid.get((i + di, j + dj))
             if nb is None or (na, nb) in dropped:
                 continue
-            d = nodes[nb].center - nodes[na].center
+            na_, nb_ = end(na, (di, dj)), end(nb, (-di, -dj))
+            d = nodes[nb_].center - nodes[na_].center
             ang = math.atan2(d[1], d[0])
             ring = (dj == 0 and j in (0, cfg.ny - 1)) or (di == 0 and i in (0, cfg.nx - 1))
-            add_edge(na, ang + rng.uniform(-jit, jit), nb, ang + math.pi + rng.uniform(-jit, jit), ring)
+            add_edge(na_, ang + rng.uniform(-jit, jit), nb_, ang + math.pi + rng.uniform(-jit, jit), ring)
+            for node, ij in ((na_, (i, j)), (nb_, (i + di, j + dj))):
+                if grid[ij] in stagger and (di if stagger[grid[ij]][0] == 1 else dj) != 0:
+                    minor_edges[node] = len(edges) - 1
+    for node in sorted(stagger):  # the link road of each offset junction
+        axis, a_node, b_node, _ = stagger[node]
+        d = nodes[b_node].center - nodes[a_node].center
+        ang = math.atan2(d[1], d[0])
+        add_edge(a_node, ang, b_node, ang + math.pi, False)
+        edges[-1].link = True
+    def arm_towards(node: int, other: int) -> _Arm:
+        """The arm of ``node`` whose road leads to lattice node ``other`` (or a half of it)."""
+        halves = {other, stagger[other][2]} if other in stagger else {other}
+        for a in nodes[node].arms:
+            e = edges[arms[a].edge]
+            if arms[e.arm_b if e.arm_a == a else e.arm_a].node in halves:
+                return arms[a]
+        raise AssertionError(f"node {node} has no road to node {other}")
+
+    min_half = math.radians(FIVE_LEG_MIN_GAP_DEG)
+    for a_ij, b_ij in diagonals:  # 5-leg junctions: arms bisecting the two lattice arms beside the diagonal
+        angs = []
+        for here, there in ((a_ij, b_ij), (b_ij, a_ij)):
+            arm1 = arm_towards(grid[here], grid[(there[0], here[1])])
+            arm2 = arm_towards(grid[here], grid[(here[0], there[1])])
+            half = 0.5 * geo.wrap_angle(arm2.angle_rad - arm1.angle_rad)
+            mid = arm1.angle_rad + half
+            if abs(half) < min_half:  # jitter closed the two lattice arms: open them (their roads bend a little)
+                half = math.copysign(min_half, half)
+                arm1.angle_rad, arm2.angle_rad = mid - half, mid + half
+            angs.append(mid)
+        add_edge(grid[a_ij], angs[0], grid[b_ij], angs[1], False)
     # Corner curves: e.g. bottom-left joins (1, 0) [arm pointing west] and (0, 1) [arm pointing south].
     nx, ny = cfg.nx, cfg.ny
     for (ci, cj) in sorted(corners):
@@ -480,9 +548,11 @@ def _layout(cfg: TownConfig, rng: np.random.Generator, origin: np.ndarray
             ang_h = geo.wrap_angle(rot + (math.pi if ci == 0 else 0.0))
             ang_v = geo.wrap_angle(rot + shear + (math.pi if cj == 0 else 0.0))
         add_edge(grid[hi], ang_h, grid[vi], ang_v, True)
-    # Tee stems: the arm that is not on the ring.
+    # Tee stems: the arm that is not on the ring (at an offset junction: its side road).
     for n in nodes:
-        if n.kind == "tee":
+        if n.idx in minor_edges:
+            n.stem_arm = next(a for a in n.arms if arms[a].edge == minor_edges[n.idx])
+        elif n.kind == "tee":
             stems = [a for a in n.arms if not edges[arms[a].edge].ring]
             if len(n.arms) != 3 or len(stems) != 1:
                 raise AssertionError(f"border node {n.idx} has {len(n.arms)} arms / {len(stems)} stems")
@@ -515,6 +585,55 @@ def _layout(cfg: TownConfig, rng: np.random.Generator, origin: np.ndarray
         n = e.fwd.lane_counts[0]
         e.fwd = _DirSpec([n, n, n], [0.2, 0.8], taper_m=8.0, carpark=True)
     return nodes, arms, edges
+
+
+def _draw_diagonals(cfg: TownConfig, rng: np.random.Generator, grid: Dict[Tuple[int, int], int]
+                    ) -> List[Tuple[Tuple[int, int], Tuple[int, int]]]:
+    """Diagonals (lattice corner a, corner b) across cells whose two diagonal corners are inner junctions, each cell
+    with chance ``five_leg_prob`` (main or anti-diagonal at random); a junction takes at most one."""
+    inner = {ij for ij in grid if 0 < ij[0] < cfg.nx - 1 and 0 < ij[1] < cfg.ny - 1}
+    used: Set[Tuple[int, int]] = set()
+    out = []
+    for i in range(1, cfg.nx - 2):
+        for j in range(1, cfg.ny - 2):
+            if rng.uniform() >= cfg.five_leg_prob:
+                continue
+            pairs = [((i, j), (i + 1, j + 1)), ((i + 1, j), (i, j + 1))]
+            if rng.uniform() < 0.5:
+                pairs.reverse()
+            for a, b in pairs:
+                if a in inner and b in inner and a not in used and b not in used:
+                    out.append((a, b))
+                    used.update((a, b))
+                    break
+    return out
+
+
+def _draw_staggers(cfg: TownConfig, rng: np.random.Generator, grid: Dict[Tuple[int, int], int], nodes: List[_Node],
+                   ax: np.ndarray, ay: np.ndarray, taken: Set[Tuple[int, int]]
+                   ) -> Dict[int, Tuple[int, int, int, int]]:
+    """Split inner 4-way junctions (not ``taken`` by a diagonal) into offset T-junctions, each with chance
+    ``stagger_prob``: node -> (axis 0 = lattice x / 1 = y, node of the half towards -axis (the original node,
+    moved), node of the half towards +axis (appended), side (+1 / -1 along the other axis) of the first half's
+    side road). Both halves become "tee" nodes ``stagger_offset_m`` apart. Without diagonals one inner junction
+    always stays a signalised 4-way one."""
+    out: Dict[int, Tuple[int, int, int, int]] = {}
+    candidates = [ij for ij in sorted(grid) if 0 < ij[0] < cfg.nx - 1 and 0 < ij[1] < cfg.ny - 1 and ij not in taken]
+    for k, ij in enumerate(candidates):
+        if rng.uniform() >= cfg.stagger_prob:
+            continue
+        if not taken and k == len(candidates) - 1 and len(out) == k:
+            continue  # a town keeps at least one signalised junction
+        axis = int(rng.integers(2))
+        offset = float(rng.uniform(*cfg.stagger_offset_m))
+        a_minor = 1 if rng.uniform() < 0.5 else -1
+        u = (ax if axis == 0 else ay) / np.linalg.norm(ax if axis == 0 else ay)
+        a = nodes[grid[ij]]
+        centre = a.center.copy()
+        a.center, a.kind = centre - 0.5 * offset * u, "tee"
+        nodes.append(_Node(len(nodes), centre + 0.5 * offset * u, "tee"))
+        out[grid[ij]] = (axis, a.idx, len(nodes) - 1, a_minor)
+    return out
 
 
 def _dropped_inner_edges(cfg: TownConfig, rng: np.random.Generator, grid: Dict[Tuple[int, int], int]
@@ -659,7 +778,7 @@ def _build_edge(cfg: TownConfig, rng: np.random.Generator, b: _Builder, nodes: L
             f = b.fid()
             wl = geo.offset(cl, (inner + outer) / 2.0)
             b.m.walkways[f] = mm.Walkway(f, geo.strip_polygon(geo.offset(cl, inner), geo.offset(cl, outer)), wl)
-    if not e.ring and rng.uniform() < cfg.midblock_crosswalk_prob:
+    if not e.ring and not e.link and rng.uniform() < cfg.midblock_crosswalk_prob:
         _midblock_crosswalk(cfg, b, e, hw_out, length)
 
 
@@ -908,16 +1027,20 @@ def _build_junction(cfg: TownConfig, rng: np.random.Generator, b: _Builder, node
 
 def _phases(node: _Node, arms: List[_Arm], conns: Dict[Tuple[int, str], List[int]]) -> List[List[int]]:
     """Four protected phases: axis A straight+right, axis A left+U, axis B straight+right, axis B left+U.
-    Axis A is the first arm and the arm most opposite it."""
+    Axis A is the first arm and the arm most opposite it. A 5-leg junction has axis A's two phases, then one phase
+    per other arm with all of its movements (split phasing)."""
     order = list(node.arms)
     first = order[0]
     opp = max(order[1:], key=lambda a: abs(geo.wrap_angle(arms[a].angle_rad - arms[first].angle_rad)))
     axis_a = [first, opp]
     axis_b = [a for a in order if a not in axis_a]
     phases = []
-    for axis in (axis_a, axis_b):
+    turns = (mm.TURN_STRAIGHT, mm.TURN_RIGHT, mm.TURN_LEFT, mm.TURN_UTURN)
+    for axis in (axis_a, axis_b) if len(order) <= 4 else (axis_a,):
         phases.append([c for a in axis for t in (mm.TURN_STRAIGHT, mm.TURN_RIGHT) for c in conns.get((a, t), [])])
         phases.append([c for a in axis for t in (mm.TURN_LEFT, mm.TURN_UTURN) for c in conns.get((a, t), [])])
+    if len(order) > 4:  # 5 legs: the three other arms one after the other, each with all of its movements
+        phases += [[c for t in turns for c in conns.get((a, t), [])] for a in axis_b]
     return [p for p in phases if p]
 
 
@@ -994,6 +1117,16 @@ _FAMILY_LIST = (
                 drop_inner_edge_prob=0.35, ring_lanes=(1, 2), inner_lanes=(1, 2, 3),
                 speed_limits_mps=_kmh(30, 40, 50, 60)),
         nx=(4, 5), ny=(3, 4)),
+    WorldFamily(
+        "junctions", "5-leg signalised junctions (a diagonal road across some lattice cells; arms ~45-90 deg apart, "
+        "split phasing) and offset (staggered) T-junction pairs 55-85 m apart; 1-2 lanes of 3.1-3.7 m, 30-60 km/h, "
+        "gentle bends",
+        _varied(block_m=(160.0, 210.0), node_jitter_m=6.0, arm_jitter_deg=4.0, lane_width_m=(3.1, 3.7),
+                skew_setback_power=1.5, ring_lanes=(1, 2), inner_lanes=(1, 2), speed_limits_mps=_kmh(30, 40, 50),
+                ring_speed_limits_mps=_kmh(50, 60), merge_split_prob=0.3, bend_prob=0.3,
+                bend_amplitude_m=(4.0, 12.0), bend_modes=(1, 2), bend_min_radius_m=60.0, five_leg_prob=0.6,
+                stagger_prob=0.7),
+        nx=(4, 5), ny=(4,)),
     # --- held out for the gen split: combinations and ranges the training families never draw
     WorldFamily(
         "skewed_arterial", "held out: skewed, rotated lattice with 3-4-lane arterials (lanes 3.7-4.0 m) at "

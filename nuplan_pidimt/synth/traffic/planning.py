@@ -13,22 +13,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from nuplan_pidimt.synth.map_model import TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, TURN_UTURN, SynthMap
-from nuplan_pidimt.synth.traffic.world import Leg
-
-LANE_CHANGE_MIN_LANE_M = 70.0  # [m] lanes shorter than this never host a lane change
-LANE_CHANGE_MAX_CURVATURE = 0.004  # [1/m]
-
-
-def lane_max_curvature(m: SynthMap, fid: int) -> float:
-    """Largest |curvature| [1/m] of a lane baseline (finite differences on its vertices)."""
-    pts = m.lanes[fid].baseline
-    if pts.shape[0] < 3:
-        return 0.0
-    d = np.diff(pts, axis=0)
-    h = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
-    ds = np.linalg.norm(d, axis=1)
-    return float(np.max(np.abs(np.diff(h)) / np.maximum(0.5 * (ds[1:] + ds[:-1]), 1e-6)))
-
+from nuplan_pidimt.synth.traffic.world import (  # noqa: F401  (re-exported: planning's lane-change rules)
+    LANE_CHANGE_MAX_CURVATURE, LANE_CHANGE_MIN_LANE_M, Leg, lane_max_curvature)
 
 def usable_connectors(m: SynthMap, lane_fid: int, light_connectors: set, allow_uturn: bool = False) -> List[int]:
     """Connectors leaving ``lane_fid`` a driver may take (no always-red ones, no U-turns unless allowed)."""
@@ -48,10 +34,15 @@ def usable_connectors(m: SynthMap, lane_fid: int, light_connectors: set, allow_u
 def plan_route(m: SynthMap, start_fid: int, start_s_m: float, min_length_m: float, rng: np.random.Generator,
                light_connectors: set, turn_weights: Optional[Dict[str, float]] = None,
                p_voluntary_change: float = 0.0, p_needed_change: float = 0.5,
-               forced_next: Optional[Dict[int, int]] = None) -> Tuple[List[Leg], Dict[int, float]]:
+               forced_next: Optional[Dict[int, int]] = None, avoid_revisits: bool = False,
+               blocked: Optional[Dict[int, Tuple[float, float]]] = None) -> Tuple[List[Leg], Dict[int, float]]:
     """Walk the lane graph from ``start_fid`` until ``min_length_m`` [m] are planned (or a dead end).
 
     :param forced_next: lane fid -> connector to take when the walk reaches that lane (no change there).
+    :param avoid_revisits: never enter a lane the plan already holds while another connector is left (long plans:
+        the simulator's paths look other vehicles up by lane, once per lane).
+    :param blocked: lane fid -> (start, end) lane-local arc lengths [m] closed by road works: a plan reaching such a
+        lane before its works changes to a free lane beside it (from where it enters the lane on; no draw).
     :return: (legs, change_start) where change_start[k] is the lane-local arc length on leg k's last lane from
         which the change to leg k+1 may begin.
     """
@@ -77,6 +68,17 @@ def plan_route(m: SynthMap, start_fid: int, start_s_m: float, min_length_m: floa
             continue
         lane_s_here = start_s_m if cur == start_fid and len(legs) == 1 and len(legs[0].fids) == 1 else 0.0
         lane = m.lanes[cur]
+        moved_over = False  # changed lanes for road works ahead
+        works = blocked.get(cur) if blocked else None
+        if works is not None and lane_s_here < works[0]:
+            free = sorted((f for f in m.adjacent_lanes(cur) if f is not None and f not in blocked),
+                          key=lambda f: not usable_connectors(m, f, light_connectors))  # lanes that lead on first
+            if free:  # road works ahead on this lane: change to the lane beside it as soon as possible
+                change_start[len(legs) - 1] = lane_s_here
+                legs.append(Leg([free[0]]))
+                cur = free[0]
+                options = usable_connectors(m, cur, light_connectors)
+                moved_over = True
         # can we change lanes on this lane?
         can_change = (lane.length_m - lane_s_here >= LANE_CHANGE_MIN_LANE_M
                       and lane_max_curvature(m, cur) <= LANE_CHANGE_MAX_CURVATURE)
@@ -84,6 +86,8 @@ def plan_route(m: SynthMap, start_fid: int, start_s_m: float, min_length_m: floa
         neighbours = [f for f in neighbours if usable_connectors(m, f, light_connectors)]
         my_turns = {m.lane_connectors[c].turn_type for c in options}
         change_to = None
+        if moved_over:
+            neighbours = []
         if neighbours:
             for nb in neighbours:
                 nb_turns = {m.lane_connectors[c].turn_type for c in usable_connectors(m, nb, light_connectors)}
@@ -102,6 +106,9 @@ def plan_route(m: SynthMap, start_fid: int, start_s_m: float, min_length_m: floa
             new_only = [c for c in options if m.lane_connectors[c].turn_type in my_turns_new - my_turns]
             if new_only:
                 options = new_only
+        if avoid_revisits:
+            seen = {f for leg in legs for f in leg.fids}
+            options = [c for c in options if m.lane_connectors[c].entry_lane_fid not in seen] or options
         if not options:
             break
         w = np.array([weights.get(m.lane_connectors[c].turn_type, 0.0) for c in options], dtype=np.float64)
@@ -112,6 +119,30 @@ def plan_route(m: SynthMap, start_fid: int, start_s_m: float, min_length_m: floa
         length += m.lane_connectors[nxt].length_m
         cur = nxt
     return legs, change_start
+
+
+def entry_into_long_lane(m: SynthMap, rng: np.random.Generator, min_length_m: float, max_curvature: float,
+                         fastest: bool = False) -> Optional[int]:
+    """A connector, drawn from ``rng``, into a lane >= ``min_length_m`` long, bent at most ``max_curvature``
+    [1/m], with a lane beside it (on the town's fastest such lanes when ``fastest``), that is entered without a
+    light or stop sign (a vehicle started some way before it arrives when planned); straight connectors first, never
+    a U-turn. None when the town has no such lane."""
+    lanes = [f for f in sorted(m.lanes) if m.lanes[f].length_m >= min_length_m
+             and any(a is not None for a in m.adjacent_lanes(f)) and lane_max_curvature(m, f) <= max_curvature]
+    if fastest and lanes:
+        top = max(m.lanes[f].speed_limit_mps for f in lanes)
+        lanes = [f for f in lanes if m.lanes[f].speed_limit_mps >= 0.85 * top]
+
+    def entry(f: int) -> Optional[int]:
+        free = sorted((m.lane_connectors[c].turn_type != TURN_STRAIGHT, c) for c in m.lanes[f].predecessor_fids
+                      if m.lane_connectors[c].turn_type != TURN_UTURN and not m.lane_connectors[c].stop_sign_fids
+                      and not m.intersections[m.lane_connectors[c].intersection_fid].signalised)
+        return free[0][1] if free else None
+
+    options = [f for f in lanes if entry(f) is not None]
+    if not options:
+        return None
+    return entry(options[int(rng.integers(len(options)))])
 
 
 def plan_length_m(m: SynthMap, legs: Sequence[Leg], start_s_m: float) -> float:

@@ -10,7 +10,15 @@ chooses its longitudinal acceleration as the minimum of IDM-style terms (Treiber
   yellow it can stop for, stop sign (full stop first, then first come first served), or a conflicting connector
   reserved by another vehicle;
 * a virtual obstacle before a crosswalk while a pedestrian crosses it;
-* the end of the path (ego) or a pending lane change that has not found a gap yet.
+* the end of the path (ego) or a pending lane change that has not found a gap yet;
+* road works (``World.blocked``) closing a lane: a stopped obstacle where they start, for a path still on that
+  lane there (plans change lanes before them);
+* scripted speed events (:class:`SpeedEvent`, dense traffic only): a lead that brakes to a lower speed or to a
+  stop, holds it, and drives on.
+
+A world with a :class:`CutIn` plan (dense traffic) has one vehicle beside the target (the ego) change into the
+target's lane when the gap it leaves in front of the target lies in a time-headway window (smaller than the
+ordinary gap acceptance asks for).
 
 The acceleration is jerk-limited, so speed profiles are smooth; headings, yaw rates and lateral accelerations
 come from the path's curvature. Connector reservations make crossing movements mutually exclusive, lights of
@@ -31,6 +39,9 @@ from shapely.geometry import LineString, Point
 
 from nuplan_pidimt.synth.map_model import LaneConnector, SynthMap
 from nuplan_pidimt.synth.traffic.path import DrivePath, PathSegment, lane_change_polyline, route_polyline
+
+LANE_CHANGE_MIN_LANE_M = 70.0  # [m] lanes shorter than this never host a planned lane change
+LANE_CHANGE_MAX_CURVATURE = 0.004  # [1/m] nor lanes bent more than this anywhere (the lateral blend stays smooth)
 
 DT_S = 0.1  # [s] simulation step; the log's 20 Hz frames are the step ends and their midpoints
 FRAMES_PER_STEP = 2
@@ -70,12 +81,71 @@ class DriverParams:
     a_lat_max_mps2: float = 2.0  # [m/s^2] curve speed
     speed_factor: float = 0.92  # fraction of the speed limit the driver wants
     lane_change_s: float = 4.5  # [s] duration of a lane change
+    # Improved IDM (Treiber & Kesting, Traffic Flow Dynamics, 2013, sec. 11.3.3): in steady following below the
+    # desired speed the gap is s0 + v T whatever the speed (plain IDM's grows as v nears v0). Dense traffic only.
+    iidm: bool = False
 
     def __post_init__(self) -> None:
         for name in ("a_max_mps2", "b_comf_mps2", "b_plan_mps2", "headway_s", "jerk_max_mps3",
                      "a_lat_max_mps2", "speed_factor", "lane_change_s"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"DriverParams.{name} must be > 0, got {getattr(self, name)}")
+
+
+EVENT_TAU_S = 0.5  # [s] a speed event tracks its target speed with this time constant
+
+
+@dataclass
+class SpeedEvent:
+    """A scripted slow-down of one vehicle (a braking lead; with ``speed_frac=0`` a stop of stop-and-go traffic).
+
+    From ``t0_s`` (simulation time) the vehicle brakes at up to ``decel_mps2`` towards ``speed_frac`` x its speed at
+    ``t0_s``, holds that speed for ``hold_s`` once reached, then drives as before. Only ever lowers the acceleration
+    the other terms ask for, so a vehicle braking for an event still respects its leader and stop lines.
+    """
+
+    t0_s: float
+    decel_mps2: float
+    speed_frac: float
+    hold_s: float
+    v_target_mps: Optional[float] = None  # set when the event starts
+    t_reached_s: Optional[float] = None  # when the target speed was reached
+    done: bool = False
+
+    def __post_init__(self) -> None:
+        if self.decel_mps2 <= 0 or not 0.0 <= self.speed_frac < 1.0 or self.hold_s < 0:
+            raise ValueError(f"SpeedEvent needs decel_mps2 > 0, 0 <= speed_frac < 1, hold_s >= 0, got "
+                             f"{self.decel_mps2}, {self.speed_frac}, {self.hold_s}")
+
+
+@dataclass(frozen=True)
+class CutIn:
+    """A planned cut-in in front of vehicle ``target_idx`` (the ego), set on a :class:`World` (``cut_in_plan``).
+
+    From ``not_before_s`` on, whenever the target drives on a lane (not changing lanes), the world looks at the
+    vehicles on the lanes beside it (same roadblock): the first one (by index) whose lane is straight and long
+    enough for a change, for which the target is the nearest vehicle behind on the target's lane, that would leave
+    a bumper gap ``g`` in front of the target with ``headway_s[0] <= g / v_target <= headway_s[1]`` and ``g >=
+    min_gap_m``, and that finds at least ``front_gap_m + front_headway_s * v`` free ahead, changes into the
+    target's lane (over ``lane_change_s`` seconds; default its own) and follows the target's route from there.
+    The cutting vehicle's lane may bend (``max_curvature``), and it must not be much slower than the target
+    (``min_speed_frac``). One cut-in per plan.
+    """
+
+    target_idx: int
+    headway_s: Tuple[float, float]
+    not_before_s: float = 0.0
+    min_gap_m: float = 5.0
+    front_gap_m: float = 4.0
+    front_headway_s: float = 0.4
+    lane_change_s: Optional[float] = None
+    max_curvature: float = 0.01  # [1/m] of the cutting vehicle's lane (lane changes of the plans: 0.004)
+    min_speed_frac: float = 0.7  # the cutting vehicle drives at least this fraction of the target's speed
+
+    def __post_init__(self) -> None:
+        lo, hi = self.headway_s
+        if not 0.0 < lo <= hi:
+            raise ValueError(f"CutIn.headway_s must be an increasing positive range, got {self.headway_s}")
 
 
 @dataclass
@@ -93,6 +163,31 @@ class Leg:
     """Graph-connected lane fids; consecutive legs are joined by a lane change to an adjacent lane."""
 
     fids: List[int]
+
+
+def lane_max_curvature(m: SynthMap, fid: int) -> float:
+    """Largest |curvature| [1/m] of a lane baseline (finite differences on its vertices)."""
+    pts = m.lanes[fid].baseline
+    if pts.shape[0] < 3:
+        return 0.0
+    d = np.diff(pts, axis=0)
+    h = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+    ds = np.linalg.norm(d, axis=1)
+    return float(np.max(np.abs(np.diff(h)) / np.maximum(0.5 * (ds[1:] + ds[:-1]), 1e-6)))
+
+
+def _iidm_accel(v: float, v0: float, z: float, a: float, b: float, delta: float = 4.0) -> float:
+    """Improved IDM acceleration [m/s^2] (Treiber & Kesting 2013, eq. 11.26) at speed ``v`` with desired speed
+    ``v0`` and ``z = s*(v, dv) / gap``."""
+    if v <= v0:
+        a_free = a * (1.0 - (v / v0) ** delta)
+        if z >= 1.0:
+            return a * (1.0 - z * z)
+        return a_free * (1.0 - z ** (2.0 * a / a_free)) if a_free > 1e-9 else 0.0
+    a_free = -b * (1.0 - (v0 / v) ** (a * delta / b))
+    if z >= 1.0:
+        return a_free + a * (1.0 - z * z)
+    return a_free
 
 
 class SimVehicle:
@@ -125,6 +220,7 @@ class SimVehicle:
         self.lane_change_events: List[Tuple[float, int, int]] = []  # (time, from fid, to fid)
         self.change_start_lane_s = dict(change_start_lane_s or {})  # leg index -> earliest lane-local s
         self.route_history: List[int] = []  # every lane / connector the vehicle's paths covered, in order
+        self.speed_events: List[SpeedEvent] = []  # scripted slow-downs, by start time (dense traffic)
         self._build_path(legs[0].fids, start_s_m)
         self.s = 0.0
 
@@ -156,6 +252,10 @@ class SimVehicle:
                 if g.fid not in self.route_history[-3:]:
                     self.route_history.append(g.fid)
         self.offsets = path.fid_offsets()
+        self.spans: Dict[int, Tuple[float, float]] = {}  # fid -> path arc lengths it covers (strict leaders)
+        for g in list(path.segments) + list(shadow):  # a lane change covers both lanes while it lasts
+            lo, hi = self.spans.get(g.fid, (g.s0_m, g.s1_m))
+            self.spans[g.fid] = (min(lo, g.s0_m), max(hi, g.s1_m))
         self.path_fids = [g.fid for g in path.segments]
         self._build_profile()
         self._build_controls()
@@ -237,6 +337,8 @@ class SimVehicle:
         v = self.v
         s_star = s0 + max(0.0, v * p.headway_s + v * (v - v_lead) / (2.0 * math.sqrt(p.a_max_mps2 * p.b_comf_mps2)))
         gap = max(gap_m, 0.05)
+        if p.iidm:
+            return _iidm_accel(v, max(v0, 0.1), s_star / gap, p.a_max_mps2, p.b_comf_mps2)
         return p.a_max_mps2 * (1.0 - (v / max(v0, 0.1)) ** 4 - (s_star / gap) ** 2)
 
     def _free(self, v0: float) -> float:
@@ -308,7 +410,46 @@ class SimVehicle:
             if acc < best:
                 best = acc
                 reason = R_LANE_CHANGE if self.leg_index + 1 < len(self.legs) else R_END
+        # 5. road works closing a lane ahead (a stopped obstacle where they start)
+        if w.blocked:
+            acc = self._works_term(v0, front)
+            if acc is not None and acc < best:
+                best, reason = acc, (R_LANE_CHANGE if pending else R_LEAD)
+        # 6. scripted slow-downs (dense traffic)
+        if self.speed_events:
+            acc = self._event_term(t_s)
+            if acc is not None and acc < best:
+                best = acc
         return best, reason
+
+    def _works_term(self, v0: float, front: float) -> Optional[float]:
+        """Stop before road works on a lane the path still runs along where they start (None when none ahead)."""
+        for g in self.path.segments:
+            works = self.world.blocked.get(g.fid)
+            if works is None or g.lane_s0_m > works[0]:
+                continue
+            s_works = g.s0_m + (works[0] - g.lane_s0_m) * self.path.scale
+            if s_works > g.s1_m + 0.1 or s_works < front - 2.0 or s_works - front > 80.0:
+                continue  # the path leaves the lane before them, has passed them, or they are far
+            return self._stop_term(s_works - 1.0, v0)
+        return None
+
+    def _event_term(self, t_s: float) -> Optional[float]:
+        """Acceleration asked for by the running :class:`SpeedEvent` (None when none runs)."""
+        for ev in self.speed_events:
+            if ev.done:
+                continue
+            if t_s < ev.t0_s:
+                return None
+            if ev.v_target_mps is None:
+                ev.v_target_mps = self.v * ev.speed_frac
+            if ev.t_reached_s is None and self.v <= ev.v_target_mps + 0.3:
+                ev.t_reached_s = t_s
+            if ev.t_reached_s is not None and t_s - ev.t_reached_s >= ev.hold_s:
+                ev.done = True
+                continue
+            return max(-ev.decel_mps2, (ev.v_target_mps - self.v) / EVENT_TAU_S)
+        return None
 
     def step(self, a_des: float) -> None:
         p = self.params
@@ -369,11 +510,18 @@ class SimVehicle:
         x, y, _, _ = self.pose()
         lane_s = float(LineString(lane.baseline).project(Point(x, y)))
         length = max(25.0, min(60.0, self.v * self.params.lane_change_s))
-        if lane.length_m - lane_s < length + 4.0:
-            if lane.length_m - lane_s < 16.0:
-                self._abandon_lane_change(cur, lane_s)
-                return
-            length = lane.length_m - lane_s - 4.0
+        lane_end = lane.length_m
+        works = self.world.blocked.get(cur) if self.world.blocked else None
+        if works is not None and lane_s < works[0]:
+            lane_end = works[0]  # the change must be over before the road works
+        if lane_end - lane_s < length + 4.0:
+            if lane_end - lane_s < 16.0:
+                if lane_end == lane.length_m:
+                    self._abandon_lane_change(cur, lane_s)
+                    return
+                length = max(lane_end - lane_s - 2.0, 8.0)  # at the works: squeeze out slowly, never give up
+            else:
+                length = lane_end - lane_s - 4.0
         if lane_s < self.change_start_lane_s.get(self.leg_index, 0.0):
             return
         if not self.world.lane_change_gap_ok(self, nxt[0], lane_s):
@@ -382,20 +530,68 @@ class SimVehicle:
         if target is None or target.length_m < lane_s + length + 3.0:
             self._abandon_lane_change(cur, lane_s)
             return
+        self._start_change(cur, lane_s, nxt, length, t_s)
+
+    def _start_change(self, cur: int, lane_s: float, nxt: Sequence[int], length: float, t_s: float) -> bool:
+        """Rebuild the path as a change from lane ``cur`` (at ``lane_s``) onto the route ``nxt`` (the next leg)."""
         old = (self.path, self.shadow, self.offsets, self.path_fids, self.v_cap, self.controls,
-               self.crosswalk_spans)
+               self.crosswalk_spans, self.spans)
         try:
             self._build_path([cur], lane_s, change_to=nxt, change_length_m=length)
         except ValueError:
             (self.path, self.shadow, self.offsets, self.path_fids, self.v_cap, self.controls,
-             self.crosswalk_spans) = old
+             self.crosswalk_spans, self.spans) = old
             self._abandon_lane_change(cur, lane_s)
-            return
+            return False
         self.lane_change_events.append((t_s, cur, nxt[0]))
         self.leg_index += 1
         self.s = 0.0
         self.reserved.clear()
         self.committed.clear()
+        return True
+
+    def try_cut_in(self, ci: CutIn, t_s: float) -> Optional[float]:
+        """Cut in as :class:`CutIn` ``ci`` describes, if its conditions hold now; the gap left [m] when started."""
+        w = self.world
+        m = w.map
+        target = w.vehicles[ci.target_idx]
+        if self.in_lane_change() or self.leg_index + 1 < len(self.legs) or self.v < ci.min_speed_frac * target.v:
+            return None
+        g = self.path.segment_at(self.s)
+        cur, t_fid = g.fid, target.current_fid()
+        if cur not in m.lanes or t_fid not in m.adjacent_lanes(cur):
+            return None
+        # cheap checks first (lane-local s of the path; the exact projection only when they pass)
+        lane = m.lanes[cur]
+        cache = map_cache(m)
+        lengths = cache.setdefault("lane_length", {})
+        for f in (cur, t_fid):
+            if f not in lengths:
+                lengths[f] = m.lanes[f].length_m
+        length = max(25.0, min(60.0, self.v * (ci.lane_change_s or self.params.lane_change_s)))
+        approx_s = g.lane_s0_m + (self.s - g.s0_m) / self.path.scale
+        if (lengths[cur] - approx_s < length + 4.0 or lengths[t_fid] < approx_s + length + 3.0
+                or w.cut_in_gap(self, ci, t_fid, approx_s) is None):
+            return None
+        curvature = cache.setdefault("lane_max_curvature", {})
+        if cur not in curvature:
+            curvature[cur] = lane_max_curvature(m, cur)
+        if curvature[cur] > ci.max_curvature:
+            return None
+        x, y, _, _ = self.pose()
+        lane_s = float(LineString(lane.baseline).project(Point(x, y)))
+        gap = w.cut_in_gap(self, ci, t_fid, lane_s)
+        if gap is None or lengths[cur] - lane_s < length + 4.0 or lengths[t_fid] < lane_s + length + 3.0:
+            return None
+        # from now on: the target's route from its lane on
+        fids = target.legs[target.leg_index].fids
+        rest = fids[fids.index(t_fid):] if t_fid in fids else [t_fid]
+        old = (self.legs, self.leg_index, self.change_start_lane_s)
+        self.legs, self.leg_index, self.change_start_lane_s = [Leg([cur]), Leg(list(rest))], 0, {}
+        if not self._start_change(cur, lane_s, self.legs[1].fids, length, t_s):
+            self.legs, self.leg_index, self.change_start_lane_s = old
+            return None
+        return gap
 
 
 def map_cache(m: SynthMap) -> Dict[str, object]:
@@ -428,6 +624,13 @@ class World:
         #: lane fid -> new plan without lane changes (set by the log builder; used when a change is abandoned)
         self.replanner = None
         self.crosswalk_busy_since: Dict[int, float] = {}
+        self.cut_in_plan: Optional[CutIn] = None  # dense traffic: a cut-in in front of the ego, once
+        #: lane fid -> (start, end) lane-local arc lengths [m] closed by road works (a stopped obstacle at start)
+        self.blocked: Dict[int, Tuple[float, float]] = {}
+        #: leaders only where a path really runs along their lane (not farther along a lane it has changed out of);
+        #: off in the default logs, which were made without it (dense traffic and road works switch it on)
+        self.strict_leaders = False
+        self.cut_ins: List[Tuple[float, int, float, float]] = []  # (time, vehicle, gap left [m], target speed)
 
     # --------------------------------------------------------------------------------------- queries
     def lane_crosswalk_spans(self, fid: int) -> List[Tuple[int, float, float]]:
@@ -465,6 +668,7 @@ class World:
         for fid, off in veh.offsets.items():
             if off - front > 100.0:
                 continue
+            span = veh.spans[fid] if self.strict_leaders else None
             for other, ls in self.by_fid.get(fid, ()):
                 if other is veh:
                     continue
@@ -472,6 +676,8 @@ class World:
                 gap = s_other - other.rear_m - front
                 if s_other <= veh.s or gap > 100.0:
                     continue
+                if span is not None and not span[0] - other.front_m <= s_other <= span[1] + other.rear_m:
+                    continue  # on that lane, but where the path no longer runs (e.g. past a lane change)
                 if best_gap is None or gap < best_gap:
                     best_gap, best_v = gap, other.v
         return best_gap, best_v
@@ -576,9 +782,59 @@ class World:
                     return False
         return True
 
+    def cut_in_gap(self, veh: SimVehicle, ci: CutIn, target_fid: int, lane_s_m: float) -> Optional[float]:
+        """The bumper gap [m] ``veh`` (at lane-local ``lane_s_m`` beside lane ``target_fid``) would leave in front of
+        the target of ``ci`` when it changed into ``target_fid`` now, if the :class:`CutIn` gap conditions hold;
+        else None."""
+        target = self.vehicles[ci.target_idx]
+        gap_target = None
+        nearest_behind = math.inf
+        for other, ls in self.by_fid.get(target_fid, ()):
+            if other is veh:
+                continue
+            if ls >= lane_s_m:
+                gap = ls - other.rear_m - lane_s_m - veh.front_m
+                if gap < ci.front_gap_m + ci.front_headway_s * veh.v:
+                    return None
+            else:
+                gap = lane_s_m - veh.rear_m - ls - other.front_m
+                nearest_behind = min(nearest_behind, gap)
+                if other is target:
+                    gap_target = gap
+        if gap_target is None or gap_target > nearest_behind or gap_target < ci.min_gap_m:
+            return None
+        v = max(target.v, 1.0)
+        if not ci.headway_s[0] * v <= gap_target <= ci.headway_s[1] * v:
+            return None
+        return gap_target
+
+    def _plan_cut_in(self, t_s: float) -> None:
+        """Carry out ``cut_in_plan`` with the first vehicle beside its target that may (see :class:`CutIn`)."""
+        ci = self.cut_in_plan
+        target = self.vehicles[ci.target_idx]
+        if t_s < ci.not_before_s or not target.active or target.in_lane_change():
+            return
+        t_fid = target.current_fid()
+        if t_fid not in self.map.lanes:
+            return
+        candidates = sorted({other.idx for side in self.map.adjacent_lanes(t_fid) if side is not None
+                             for other, _ in self.by_fid.get(side, ()) if other.category == "vehicle"})
+        for idx in candidates:
+            veh = self.vehicles[idx]
+            if veh is target or not veh.active:
+                continue
+            gap = veh.try_cut_in(ci, t_s)
+            if gap is not None:
+                self.cut_ins.append((t_s, idx, gap, target.v))
+                self.cut_in_plan = None
+                self._index()
+                return
+
     # --------------------------------------------------------------------------------------- stepping
     def step(self, t_s: float) -> List[Tuple[float, int]]:
         self._index()
+        if self.cut_in_plan is not None:
+            self._plan_cut_in(t_s)
         for veh in self.vehicles:
             if veh.active:
                 veh.try_lane_change(t_s)
