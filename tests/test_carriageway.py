@@ -3,24 +3,15 @@ import numpy as np
 import pytest
 
 from nuplan_pidimt.config import CarriagewayConfig, FeatureConfig
-from nuplan_pidimt.features.raw import EgoTrack, MapLane, ObjectFrame, RawScene
+from nuplan_pidimt.features.raw import EgoTrack, ObjectFrame, RawScene
 from nuplan_pidimt.features.route_frame import RouteFrame
 from nuplan_pidimt.physics.carriageway import Bounds, CarriagewayProjection, carriageway_bounds, lane_bounds, \
     project_path
 
+from test_route_frame import lane, straight  # the hand-made roads of the route-frame tests
+
 CC = CarriagewayConfig(enabled=True)  # edge margin 0.1 m
 INSET = 2.297 / 2 + 0.1  # half the Pacifica's width + the margin
-
-
-def straight(x0, x1, y, n=50):
-    x = np.linspace(x0, x1, n)
-    return np.stack([x, np.full(n, float(y))], axis=-1)
-
-
-def lane(lane_id, roadblock, centre, width=3.5):
-    d = np.gradient(centre, axis=0)
-    n = np.stack([-d[:, 1], d[:, 0]], axis=-1) / np.linalg.norm(d, axis=1, keepdims=True)
-    return MapLane(lane_id, roadblock, centre, centre + width / 2 * n, centre - width / 2 * n, 10.0)
 
 
 def scene(x, y, lanes, route, speed=5.0):

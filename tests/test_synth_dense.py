@@ -4,7 +4,6 @@ drawn headways, the improved IDM's steady gap, braking leads, cut-ins into the e
 by the devkit)."""
 from __future__ import annotations
 
-import hashlib
 import math
 import os
 
@@ -12,7 +11,7 @@ import numpy as np
 import pytest
 
 from nuplan_pidimt.synth import map_model as mm
-from nuplan_pidimt.synth.benchmark import MANIFEST_NAME, generate_benchmark, is_dense_log
+from nuplan_pidimt.synth.benchmark import generate_benchmark, is_dense_log
 from nuplan_pidimt.synth.cli import main
 from nuplan_pidimt.synth.logdb import write_log_db
 from nuplan_pidimt.synth.maps import families as fam
@@ -24,6 +23,8 @@ from nuplan_pidimt.synth.traffic.dense import (DenseTraffic, add_dense_traffic, 
 from nuplan_pidimt.synth.traffic.world import (DT_S, EGO_HEIGHT_M, EGO_LENGTH_M, EGO_REAR_AXLE_TO_CENTER_M,
                                                EGO_WIDTH_M, CutIn, DriverParams, Leg, SimVehicle, SpeedEvent, World,
                                                _iidm_accel)
+
+from test_synth_families import tree_digest
 
 TINY = LogConfig(duration_s=30.0, warmup_s=2.0, num_scenes=10)
 TINY_DENSE = LogConfig(duration_s=30.0, warmup_s=2.0, num_scenes=10, dense=DenseTraffic())
@@ -271,19 +272,6 @@ def test_dense_config_validation():
     assert LogConfig().dense is None
 
 
-def _digest(root: str) -> str:
-    h = hashlib.sha256()
-    for d, _, names in sorted(os.walk(root)):
-        for n in sorted(names):
-            p = os.path.join(d, n)
-            if os.path.relpath(p, root) == MANIFEST_NAME:
-                continue
-            h.update(os.path.relpath(p, root).encode())
-            with open(p, "rb") as f:
-                h.update(f.read())
-    return h.hexdigest()
-
-
 @pytest.fixture(scope="module")
 def dense_bench(tmp_path_factory):
     out = str(tmp_path_factory.mktemp("dense_bench"))
@@ -301,7 +289,7 @@ def test_dense_benchmark_same_seed_same_bytes(dense_bench, tmp_path):
     again = str(tmp_path / "again")
     generate_benchmark(again, seed=2, split_sizes={"val": 2}, log_config=TINY, workers=1, dense_traffic=1.0,
                        families=("junctions",))
-    assert _digest(again) == _digest(out)
+    assert tree_digest(again) == tree_digest(out)
 
 
 def test_dense_fraction_and_arguments(tmp_path, capsys):

@@ -55,8 +55,9 @@ DEFAULT_MAPS_SEED0_SHA = "2276fe9e5cfdc9bc59266407f18395d6294bba1c75c586f4f5cf1c
 TINY_BENCH_SEED1_SHA = "8e4df425b329c2fa17be2289a4c62f3bbe4831caa05deb7452b72f675285e5ca"
 
 
-def _digest(root: str) -> str:
-    """Over the benchmark's files; not the manifest of what was written (added after these digests were taken)."""
+def tree_digest(root: str) -> str:
+    """sha256 over (relative path, bytes) of every file under ``root`` in sorted order, the manifest of what was
+    written excepted (added after the digests above were taken); the synth tests' one digest."""
     h = hashlib.sha256()
     for d, _, names in sorted(os.walk(root)):
         for n in sorted(names):
@@ -182,7 +183,7 @@ def test_family_same_seed_same_map_bytes(tmp_path):
         for k, seed in enumerate((5, 5, 6)):
             root = str(tmp_path / f"{family}-{k}")
             write_maps(root, [family_town(family, "us-ma-boston", seed)])
-            roots.append(_digest(root))
+            roots.append(tree_digest(root))
         assert roots[0] == roots[1] and roots[0] != roots[2]
 
 
@@ -203,16 +204,16 @@ def test_family_registry_and_checks():
 def test_default_maps_bytes_unchanged(tmp_path):
     root = str(tmp_path / "m")
     write_maps(root, default_maps(0))
-    assert _digest(root) == DEFAULT_MAPS_SEED0_SHA
+    assert tree_digest(root) == DEFAULT_MAPS_SEED0_SHA
     root2 = str(tmp_path / "m2")
     write_maps(root2, family_maps(0, ("grid",)))
-    assert _digest(root2) == DEFAULT_MAPS_SEED0_SHA
+    assert tree_digest(root2) == DEFAULT_MAPS_SEED0_SHA
 
 
 def test_default_benchmark_bytes_unchanged(tmp_path):
     out = str(tmp_path / "b")
     generate_benchmark(out, seed=1, split_sizes={"val": 2}, log_config=SMALL, workers=1)
-    assert _digest(out) == TINY_BENCH_SEED1_SHA
+    assert tree_digest(out) == TINY_BENCH_SEED1_SHA
     assert not os.path.exists(os.path.join(out, "maps_gen"))
 
 
@@ -253,7 +254,7 @@ def test_gen_split_deterministic_and_stale_gen_removed(gen_bench, tmp_path):
     b = str(tmp_path / "b")
     generate_benchmark(b, seed=4, split_sizes={"val": 1, "gen": 3}, log_config=SMALL, workers=1,
                        families=("curvy", "skewed"))
-    assert _digest(out) == _digest(b)
+    assert tree_digest(out) == tree_digest(b)
     generate_benchmark(b, seed=4, split_sizes={"val": 1}, log_config=SMALL, workers=1)  # no gen this time
     assert not os.path.exists(os.path.join(b, "maps_gen"))
     assert not os.path.exists(os.path.join(b, "config", "scenario_filter", "synth_gen.yaml"))

@@ -4,9 +4,7 @@ side roads on opposite sides, determinism, and the devkit's map API on such a to
 run on the family's towns in ``test_synth_families.py``."""
 from __future__ import annotations
 
-import hashlib
 import math
-import os
 import warnings
 
 import numpy as np
@@ -17,6 +15,8 @@ from nuplan_pidimt.synth.maps import geometry as geo
 from nuplan_pidimt.synth.maps.build import MAPS_JSON_NAME, write_maps
 from nuplan_pidimt.synth.maps.families import FAMILIES, TRAIN_FAMILIES, TownConfig, build_town, family_town
 from nuplan_pidimt.synth.traffic.world import connector_conflicts
+
+from test_synth_families import tree_digest
 
 BLOCK_M = 170.0
 STRAIGHT = dict(block_m=(BLOCK_M, BLOCK_M), node_jitter_m=0.0, arm_jitter_deg=0.0, merge_split_prob=0.0,
@@ -132,21 +132,12 @@ def test_junction_knobs_validated_and_default_draws_nothing():
     assert max(len(i.approach_roadblock_fids) for i in m.intersections.values()) == 4
 
 
-def _digest(root: str) -> str:
-    h = hashlib.sha256()
-    for d, _, names in sorted(os.walk(root)):
-        for n in sorted(names):
-            with open(os.path.join(d, n), "rb") as f:
-                h.update(os.path.relpath(os.path.join(d, n), root).encode() + f.read())
-    return h.hexdigest()
-
-
 def test_junctions_family_same_seed_same_bytes(tmp_path):
     roots = []
     for k, seed in enumerate((3, 3, 4)):
         root = str(tmp_path / f"j{k}")
         write_maps(root, [family_town("junctions", "sg-one-north", seed)])
-        roots.append(_digest(root))
+        roots.append(tree_digest(root))
     assert roots[0] == roots[1] != roots[2]
 
 

@@ -28,6 +28,7 @@ from typing import List, Optional, Sequence, Tuple
 import numpy as np
 
 from nuplan_pidimt.config import CarriagewayConfig, FeatureConfig
+from nuplan_pidimt.features.builder import lanes_in_range
 from nuplan_pidimt.features.geometry import points_to_local, wrap_angle
 from nuplan_pidimt.features.raw import MapLane, RawScene
 from nuplan_pidimt.features.route_frame import RouteFrame, RouteFrameConfig
@@ -84,8 +85,6 @@ def lane_bounds(boundaries: Sequence[Tuple[np.ndarray, np.ndarray]],
 
 def route_lanes(raw: RawScene, cfg: FeatureConfig) -> List[MapLane]:
     """The lanes (and connectors) of the route's roadblocks whose centreline comes within ``map_radius_m``."""
-    from nuplan_pidimt.features.builder import lanes_in_range  # builder imports the route frame: keep it lazy
-
     route = set(raw.route_roadblock_ids)
     return [lane for _, lane in lanes_in_range(raw, cfg) if lane.roadblock_id in route]
 
