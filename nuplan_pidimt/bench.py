@@ -421,48 +421,42 @@ def bench_scan(preset: str = "base", batch: int = 1, threads: Optional[int] = No
     return lines
 
 
+def _call_options(p: argparse.ArgumentParser, repeats: int, warmup: int) -> None:
+    """The options of one planning call shared by ``bench model`` and ``bench profile``."""
+    p.add_argument("--preset", default="base", choices=sorted(PRESETS))
+    p.add_argument("--steps", type=int, default=10)
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--repeats", type=int, default=repeats)
+    p.add_argument("--warmup", type=int, default=warmup)
+    p.add_argument("--no-phnn", action="store_true", help="skip PHNN guidance (to measure its cost)")
+    p.add_argument("--collision", action="store_true",
+                   help="with the collision constraint (CollisionGuidanceConfig defaults, as planner=pidimt)")
+    p.add_argument("--smoothing", action="store_true",
+                   help="with the speed smoothing (SpeedSmoothingConfig defaults, as planner=pidimt)")
+    p.add_argument("--agents", type=int, default=None,
+                   help="a crowd of this many valid neighbour agents (default: the preset's scene, 70%% valid)")
+    p.add_argument("--in-range", type=int, default=None,
+                   help="the planner's whole call (features + sampling) on a synthetic scene with this many agents "
+                        "in range, of which the features keep the nearest num_neighbors")
+    p.add_argument("--checkpoint", default=None,
+                   help="time this checkpoint's network and weights (realistic plans) instead of --preset")
+    p.add_argument("--reference", action="store_true",
+                   help="the reference path (sample_plans fast=False; the same plans) instead of the fast path")
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pidimt bench", description="Pi-DiMT benchmarks (JSON lines)")
     sub = parser.add_subparsers(dest="what", required=True)
     m = sub.add_parser("model", help="latency of one planning call (batch 1, encoder + sampler + PHNN)")
-    m.add_argument("--preset", default="base", choices=sorted(PRESETS))
-    m.add_argument("--steps", type=int, default=10)
-    m.add_argument("--threads", type=int, default=None)
-    m.add_argument("--repeats", type=int, default=20)
-    m.add_argument("--warmup", type=int, default=3)
+    _call_options(m, repeats=20, warmup=3)
     m.add_argument("--seed", type=int, default=0)
     m.add_argument("--order", type=int, default=None, choices=(1, 2, 3), help="DPM-Solver++ order (default: preset)")
-    m.add_argument("--no-phnn", action="store_true", help="skip PHNN guidance (to measure its cost)")
-    m.add_argument("--collision", action="store_true",
-                   help="with the collision constraint (CollisionGuidanceConfig defaults, as planner=pidimt)")
-    m.add_argument("--smoothing", action="store_true",
-                   help="with the speed smoothing (SpeedSmoothingConfig defaults, as planner=pidimt)")
-    m.add_argument("--agents", type=int, default=None,
-                   help="a crowd of this many valid neighbour agents (default: the preset's scene, 70%% valid)")
-    m.add_argument("--in-range", type=int, default=None,
-                   help="the planner's whole call (features + sampling) on a synthetic scene with this many agents "
-                        "in range, of which the features keep the nearest num_neighbors")
     m.add_argument("--compile", action="store_true",
                    help="the fast path's steps through torch.compile (PiDiMT.compile_inference; warm-up compiles)")
-    m.add_argument("--checkpoint", default=None,
-                   help="time this checkpoint's network and weights (realistic plans) instead of --preset")
-    m.add_argument("--reference", action="store_true",
-                   help="the reference path (sample_plans fast=False; the same plans) instead of the fast path")
     m.add_argument("--against", metavar="PATH", default=None,
                    help="also time Diffusion Planner's network from its checkout at PATH, alternating with ours")
     pr = sub.add_parser("profile", help="where one planning call's time goes, per stage")
-    pr.add_argument("--preset", default="base", choices=sorted(PRESETS))
-    pr.add_argument("--steps", type=int, default=10)
-    pr.add_argument("--threads", type=int, default=None)
-    pr.add_argument("--repeats", type=int, default=10)
-    pr.add_argument("--warmup", type=int, default=2)
-    pr.add_argument("--no-phnn", action="store_true")
-    pr.add_argument("--collision", action="store_true")
-    pr.add_argument("--smoothing", action="store_true")
-    pr.add_argument("--agents", type=int, default=None)
-    pr.add_argument("--reference", action="store_true")
-    pr.add_argument("--checkpoint", default=None)
-    pr.add_argument("--in-range", type=int, default=None)
+    _call_options(pr, repeats=10, warmup=2)
     s = sub.add_parser("scan", help="speed of the Mamba selective-scan back-ends")
     s.add_argument("--preset", default="base", choices=sorted(PRESETS))
     s.add_argument("--batch", type=int, default=1)
