@@ -156,6 +156,7 @@ class PiDiMT(nn.Module):
         self.register_buffer("_agent_kind", torch.tensor([0] + [1] * (self.num_agents - 1)), persistent=False)
         self.phnn: Optional[nn.Module] = _build_phnn(cfg)
         self._compiled_core: Optional[object] = None  # compile_inference(): torch.compile of _blocks_inference
+        self._compiled_encoder: Optional[object] = None  # compile_inference(): torch.compile of the encoder's fast path
 
     # --- normalisation -----------------------------------------------------------------------------------------
     def set_normalization(self, stats: Mapping[str, Sequence[float]]) -> None:
@@ -174,7 +175,8 @@ class PiDiMT(nn.Module):
         """
         validate_batch(batch, self.cfg.features, require_targets=False)
         norm = self.normalizer.normalize_inputs(batch)
-        memory, memory_mask, route, agent_valid = self.encoder(dict(batch), norm, fast=fast)  # [B, M, d], ...
+        encoder = self._compiled_encoder if (fast and self._compiled_encoder is not None) else self.encoder
+        memory, memory_mask, route, agent_valid = encoder(dict(batch), norm, fast=fast)  # [B, M, d], ...
         pooled = masked_mean(memory, memory_mask, dim=1)  # [B, d]
         memory_kv = [block.precompute_memory(memory) for block in self.blocks]  # once per sample call
         valid = agent_valid[:, :self.num_agents]
@@ -282,18 +284,21 @@ class PiDiMT(nn.Module):
         return self.final.forward_modulated(tokens, final_mods) * vf[..., None]  # [B, N, (1 + T) 4]
 
     def compile_inference(self, enabled: bool = True, **compile_kwargs: object) -> None:
-        """Run the fast path's per-step blocks through ``torch.compile`` (optional; off by default).
+        """Run the fast path's per-step blocks and the scene encoder's fast path through ``torch.compile``
+        (optional; off by default).
 
-        On CPU it fuses the many small operations of a batch-1 step (needs a C++ compiler; the first steps of
-        each new shape compile, tens of seconds). Same function to float rounding (``tests/test_fast_path.py``).
+        On CPU it fuses the many small operations of a batch-1 step and of the encoder's Mixer and fusion layers
+        (needs a C++ compiler; the first calls of each new shape compile, tens of seconds). Same function to float rounding (``tests/test_fast_path.py``).
         ``enabled=False`` goes back to eager. Extra keyword arguments go to ``torch.compile`` (default
         ``dynamic=False``).
         """
         if not enabled:
             self._compiled_core = None
+            self._compiled_encoder = None
             return
         compile_kwargs.setdefault("dynamic", False)
         self._compiled_core = torch.compile(self._blocks_inference, **compile_kwargs)
+        self._compiled_encoder = torch.compile(self.encoder, **compile_kwargs)
 
     def forward(self, x_t: Tensor, t: Tensor, ctx: SceneContext) -> Tensor:
         """Alias of :meth:`denoise` (``model(x_t, t, ctx)``)."""
