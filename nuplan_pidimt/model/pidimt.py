@@ -288,7 +288,8 @@ class PiDiMT(nn.Module):
         (optional; off by default).
 
         On CPU it fuses the many small operations of a batch-1 step and of the encoder's Mixer and fusion layers
-        (needs a C++ compiler; the first calls of each new shape compile, tens of seconds). Same function to float rounding (``tests/test_fast_path.py``).
+        (needs a C++ compiler; the first calls of each new shape compile, tens of seconds). Same function to float
+        rounding (``tests/test_fast_path.py``).
         ``enabled=False`` goes back to eager. Extra keyword arguments go to ``torch.compile`` (default
         ``dynamic=False``).
         """
