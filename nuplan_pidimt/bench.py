@@ -56,6 +56,7 @@
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import os
 import statistics
@@ -145,31 +146,14 @@ def crowd_scene(num_agents: int, seed: int = 0, cfg: Optional[Any] = None) -> An
                     route_roadblock_ids=("rb_along",))
 
 
-def _planning_call(preset: str, steps: int, seed: int = 0, order: Optional[int] = None,
-                   use_phnn: Optional[bool] = None, collision: bool = False, smoothing: bool = False,
-                   agents: Optional[int] = None, fast: bool = True, checkpoint: Optional[str] = None,
-                   in_range: Optional[int] = None, compile_steps: bool = False
-                   ) -> Tuple[Callable[[], object], Any, Dict[str, Any]]:
-    """(one planning call as a function, the model, the scene batch) for :func:`bench_model` / :func:`bench_profile`;
-    with ``checkpoint`` its network and weights (and feature layout, ``agents`` replacing its neighbour count)
-    instead of ``preset`` with random initial weights; with ``in_range`` the planner's whole call on
-    :func:`crowd_scene`: features built (the nearest ``num_neighbors`` kept), then sampled."""
+def _bench_network(preset: str, checkpoint: Optional[str], agents: Optional[int]) -> Any:
+    """The network timed (in eval mode): ``preset`` with random initial weights (drawn from torch's global
+    generator), or the ``checkpoint``'s network and weights; with ``agents``, its feature layout holds that many
+    neighbours."""
     import dataclasses
 
-    from nuplan_pidimt.config import CollisionGuidanceConfig, SpeedSmoothingConfig
-    from nuplan_pidimt.inference import sample_plans
     from nuplan_pidimt.model.pidimt import PiDiMT
-    from nuplan_pidimt.physics.collision import CollisionGuidance
-    from nuplan_pidimt.physics.speed_profile import SpeedSmoother
-    from nuplan_pidimt.schema import random_batch
 
-    if steps < 1:
-        raise ValueError(f"need steps >= 1, got {steps}")
-    if agents is not None and agents < 1:
-        raise ValueError(f"--agents must be >= 1, got {agents}")
-    if in_range is not None and (in_range < 1 or agents is not None):
-        raise ValueError(f"--in-range must be >= 1 and excludes --agents, got {in_range}")
-    torch.manual_seed(seed)
     trained = None
     if checkpoint is not None:
         from nuplan_pidimt.checkpoint import build_model, load_checkpoint
@@ -185,24 +169,60 @@ def _planning_call(preset: str, steps: int, seed: int = 0, order: Optional[int] 
     if trained is not None:  # no weight depends on the neighbour count
         model.load_state_dict(trained.state_dict())
         model.set_normalization(trained.normalization_stats())
+    return model
+
+
+def _bench_batch(features: Any, seed: int, agents: Optional[int]) -> Dict[str, Any]:
+    """The random scene batch (one sample) of :func:`_planning_call`; with ``agents``, a crowd: every agent slot
+    valid over the whole history (ego at the origin)."""
+    from nuplan_pidimt.schema import random_batch
+
+    batch = random_batch(features, batch_size=1, generator=torch.Generator().manual_seed(seed), with_targets=False)
+    if agents is not None:  # the crowd: every agent slot valid over the whole history (ego at the origin)
+        crowd = random_batch(features, batch_size=1, generator=torch.Generator().manual_seed(seed + 2),
+                             with_targets=False, fill=1.0)
+        batch["agents_past"], batch["agents_past_mask"] = crowd["agents_past"], crowd["agents_past_mask"]
+    return batch
+
+
+def _planning_call(preset: str, steps: int, seed: int = 0, order: Optional[int] = None,
+                   use_phnn: Optional[bool] = None, collision: bool = False, smoothing: bool = False,
+                   agents: Optional[int] = None, fast: bool = True, checkpoint: Optional[str] = None,
+                   in_range: Optional[int] = None, compile_steps: bool = False
+                   ) -> Tuple[Callable[[], object], Any, Dict[str, Any]]:
+    """(one planning call as a function, the model, the scene batch) for :func:`bench_model` / :func:`bench_profile`;
+    with ``checkpoint`` its network and weights (and feature layout, ``agents`` replacing its neighbour count)
+    instead of ``preset`` with random initial weights; with ``in_range`` the planner's whole call on
+    :func:`crowd_scene`: features built (the nearest ``num_neighbors`` kept), then sampled."""
+    from nuplan_pidimt.config import CollisionGuidanceConfig, SpeedSmoothingConfig
+    from nuplan_pidimt.inference import sample_plans
+    from nuplan_pidimt.postprocess.collision import CollisionGuidance
+    from nuplan_pidimt.postprocess.pipeline import PostProcessing
+    from nuplan_pidimt.postprocess.speed_profile import SpeedSmoother
+
+    if steps < 1:
+        raise ValueError(f"need steps >= 1, got {steps}")
+    if agents is not None and agents < 1:
+        raise ValueError(f"--agents must be >= 1, got {agents}")
+    if in_range is not None and (in_range < 1 or agents is not None):
+        raise ValueError(f"--in-range must be >= 1 and excludes --agents, got {in_range}")
+    torch.manual_seed(seed)
+    model = _bench_network(preset, checkpoint, agents)
+    cfg = model.cfg
     if compile_steps:
         if not fast:
             raise ValueError("--compile compiles the fast path's steps; it excludes --reference")
         model.compile_inference()
-    batch = random_batch(cfg.features, batch_size=1, generator=torch.Generator().manual_seed(seed),
-                         with_targets=False)
-    if agents is not None:  # the crowd: every agent slot valid over the whole history (ego at the origin)
-        crowd = random_batch(cfg.features, batch_size=1, generator=torch.Generator().manual_seed(seed + 2),
-                             with_targets=False, fill=1.0)
-        batch["agents_past"], batch["agents_past_mask"] = crowd["agents_past"], crowd["agents_past_mask"]
+    batch = _bench_batch(cfg.features, seed, agents)
     gen = torch.Generator().manual_seed(seed + 1)
     guard = CollisionGuidance(CollisionGuidanceConfig(enabled=True), cfg.features) if collision else None
     smoother = SpeedSmoother(SpeedSmoothingConfig(enabled=True), cfg.features) if smoothing else None
+    post = PostProcessing(collision=guard, smoother=smoother)
 
     def call() -> object:
         with torch.no_grad():
-            return sample_plans(model, batch, steps=steps, generator=gen, order=order, use_phnn=use_phnn,
-                                collision=guard, smoother=smoother, fast=fast)
+            return sample_plans(model, batch, steps=steps, generator=gen, order=order, use_phnn=use_phnn, post=post,
+                                fast=fast)
 
     if in_range is None:
         return call, model, batch
@@ -214,7 +234,7 @@ def _planning_call(preset: str, steps: int, seed: int = 0, order: Optional[int] 
         features = builder.build_features(raw, cfg.features, builder.scene_frame(raw, cfg.features))
         with torch.no_grad():
             return sample_plans(model, builder.collate([features]), steps=steps, generator=gen, order=order,
-                                use_phnn=use_phnn, collision=guard, smoother=smoother, fast=fast)
+                                use_phnn=use_phnn, post=post, fast=fast)
 
     return planner_call, model, builder.collate([builder.build_features(raw, cfg.features,
                                                                         builder.scene_frame(raw, cfg.features))])
@@ -291,6 +311,71 @@ def _summary(times: List[float], cpu: List[float]) -> Dict[str, float]:
             "cpu_median_ms": round(statistics.median(cpu), 3)}
 
 
+class _StageTimer:
+    """Wall time [s] per stage label of the methods and functions it wraps (``acc``); only the outermost timed
+    call counts, so stages do not overlap. :meth:`restore` puts the originals back."""
+
+    def __init__(self) -> None:
+        self.acc: Dict[str, float] = {}
+        self.timed: List[Tuple[Any, str, Any]] = []  # (object, attribute, original) to restore
+        self.depth = 0
+
+    def timer(self, label: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+        def timed_fn(*args: Any, **kwargs: Any) -> Any:
+            self.depth += 1
+            t0 = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                self.depth -= 1
+                if self.depth == 0:
+                    self.acc[label] = self.acc.get(label, 0.0) + time.perf_counter() - t0
+        return timed_fn
+
+    def wrap(self, obj: Any, name: str, label: str) -> None:
+        """Time attribute ``name`` of ``obj`` (an instance or a module) as ``label``."""
+        original = obj.__dict__.get(name)
+        self.timed.append((obj, name, original))
+        setattr(obj, name, self.timer(label, getattr(obj, name)))
+
+    def wrap_class(self, cls: type, name: str, label: str) -> None:
+        """Time method ``name`` of every instance of ``cls`` as ``label``."""
+        self.timed.append((cls, name, cls.__dict__[name]))
+        setattr(cls, name, self.timer(label, cls.__dict__[name]))
+
+    def restore(self) -> None:
+        for obj, name, original in reversed(self.timed):
+            if original is None:
+                delattr(obj, name)
+            else:
+                setattr(obj, name, original)
+
+
+def _time_stages(timer: _StageTimer, model: Any) -> None:
+    """Wrap the stages of one planning call: encoder, conditioning, each block path, final layer, PHNN, features,
+    collision constraint and speed smoothing."""
+    timer.wrap(model, "encode", "encoder")
+    for block in model.blocks:
+        timer.wrap(block, "modulation", "conditioning")
+        for kind, path in zip(block.kinds, block.paths):
+            timer.wrap(path, "forward", kind)
+            if hasattr(path, "forward_inference"):
+                timer.wrap(path, "forward_inference", kind)
+    timer.wrap(model, "prepare_steps", "conditioning")
+    timer.wrap(model.final, "forward_modulated", "final_layer")
+    if model.phnn is not None:
+        timer.wrap(model.phnn, "forward", "phnn")
+    from nuplan_pidimt.features import builder
+    from nuplan_pidimt.postprocess import collision as collision_mod
+    from nuplan_pidimt.postprocess import speed_profile
+
+    for name in ("build_features", "scene_frame"):  # --in-range: the features of the raw scene
+        timer.wrap(builder, name, "features")
+    # per class: the constraint's variant() makes new instances
+    timer.wrap_class(collision_mod.CollisionGuidance, "apply", "collision")
+    timer.wrap_class(speed_profile.SpeedSmoother, "apply", "smoothing")
+
+
 def bench_profile(preset: str, steps: int = 10, threads: Optional[int] = None, repeats: int = 10, warmup: int = 2,
                   seed: int = 0, use_phnn: Optional[bool] = None, collision: bool = False, smoothing: bool = False,
                   agents: Optional[int] = None, fast: bool = True, checkpoint: Optional[str] = None,
@@ -301,65 +386,19 @@ def bench_profile(preset: str, steps: int = 10, threads: Optional[int] = None, r
     n_threads = _set_threads(threads)
     call, model, batch = _planning_call(preset, steps, seed, None, use_phnn, collision, smoothing, agents, fast,
                                         checkpoint, in_range)
-    acc: Dict[str, float] = {}
-    timed: List[Tuple[Any, str, Any]] = []  # (object, attribute, original) to restore
-    depth = [0]  # only the outermost timed call counts: stages do not overlap
-
-    def timer(label: str, fn: Callable[..., Any]) -> Callable[..., Any]:
-        def timed_fn(*args: Any, **kwargs: Any) -> Any:
-            depth[0] += 1
-            t0 = time.perf_counter()
-            try:
-                return fn(*args, **kwargs)
-            finally:
-                depth[0] -= 1
-                if depth[0] == 0:
-                    acc[label] = acc.get(label, 0.0) + time.perf_counter() - t0
-        return timed_fn
-
-    def wrap(obj: Any, name: str, label: str) -> None:
-        original = obj.__dict__.get(name)
-        timed.append((obj, name, original))
-        setattr(obj, name, timer(label, getattr(obj, name)))
-
-    wrap(model, "encode", "encoder")
-    for block in model.blocks:
-        wrap(block, "modulation", "conditioning")
-        for kind, path in zip(block.kinds, block.paths):
-            wrap(path, "forward", kind)
-            if hasattr(path, "forward_inference"):
-                wrap(path, "forward_inference", kind)
-    wrap(model, "prepare_steps", "conditioning")
-    wrap(model.final, "forward_modulated", "final_layer")
-    if model.phnn is not None:
-        wrap(model.phnn, "forward", "phnn")
-    from nuplan_pidimt.features import builder
-    from nuplan_pidimt.physics import collision as collision_mod
-    from nuplan_pidimt.physics import speed_profile
-
-    for name in ("build_features", "scene_frame"):  # --in-range: the features of the raw scene
-        wrap(builder, name, "features")
-
-    classes = [(collision_mod.CollisionGuidance, "apply", "collision"), (speed_profile.SpeedSmoother, "apply",
-                                                                         "smoothing")]
-    for cls, name, label in classes:  # per class: the constraint's variant() makes new instances
-        timed.append((cls, name, cls.__dict__[name]))
-        setattr(cls, name, timer(label, cls.__dict__[name]))
+    timer = _StageTimer()
+    _time_stages(timer, model)
     try:
         for _ in range(warmup):
             call()
-        acc.clear()
+        timer.acc.clear()
         t0 = time.perf_counter()
         for _ in range(repeats):
             call()
         total = (time.perf_counter() - t0) / repeats * 1000.0
     finally:
-        for obj, name, original in reversed(timed):
-            if original is None:
-                delattr(obj, name)
-            else:
-                setattr(obj, name, original)
-    stages = {k: round(v / repeats * 1000.0, 2) for k, v in sorted(acc.items(), key=lambda kv: -kv[1])}
+        timer.restore()
+    stages = {k: round(v / repeats * 1000.0, 2) for k, v in sorted(timer.acc.items(), key=lambda kv: -kv[1])}
     stages["rest"] = round(total - sum(stages.values()), 2)
     return {"preset": preset if checkpoint is None else Path(checkpoint).name, "steps": steps,
             "threads": n_threads, "repeats": repeats, "collision": collision,
@@ -411,10 +450,10 @@ def bench_scan(preset: str = "base", batch: int = 1, threads: Optional[int] = No
             dev = float((run(backend, False).cpu() - reference).abs().max())
         for mode, grad in (("forward", False), ("forward_backward", True)):
             if grad:
-                timing = _timeit(lambda: run(backend, True), repeats, warmup)
+                timing = _timeit(functools.partial(run, backend, True), repeats, warmup)
             else:
                 with torch.no_grad():
-                    timing = _timeit(lambda: run(backend, False), repeats, warmup)
+                    timing = _timeit(functools.partial(run, backend, False), repeats, warmup)
             lines.append({"bench": "scan", "backend": backend, "mode": mode, "batch": batch, "d_inner": d_inner,
                           "seq_len": seq_len, "d_state": d_state, "threads": n_threads, **timing,
                           "max_abs_diff_vs_sequential": dev})

@@ -18,6 +18,9 @@ key                 content
 Only tensors, dicts, lists, strings and numbers are stored, so ``torch.load(weights_only=True)`` reads it:
 loading a checkpoint never executes pickled code. Writes are atomic (temporary file + :func:`os.replace`), so an
 interrupted save leaves the previous file intact.
+
+:func:`resolve_checkpoint_path` says which file a planner's ``checkpoint_path`` names (a shipped checkpoint by bare
+name, the default shipped one for ``null``).
 """
 from __future__ import annotations
 
@@ -241,3 +244,73 @@ def build_model(ckpt: Checkpoint, use_ema: bool = True, device: Union[str, torch
         except ValueError as e:
             raise CheckpointError(where, f"invalid norm_stats: {e}") from e
     return model.to(device).eval()
+
+
+# --- which file a planner loads ----------------------------------------------------------------------------------
+CHECKPOINT_DIRS = ("checkpoints",)  # searched package-relative, then at the repository root
+DEFAULT_CHECKPOINT_NAMES = ("pidimt_small_route_synth.pt",)  # the default shipped checkpoint (checkpoints/README.md)
+
+
+def _hydra_original_cwd() -> Optional[Path]:
+    """The working directory a hydra run started in (the devkit's scripts change into their output folder)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.cwd) if HydraConfig.initialized() else None
+    except Exception:  # noqa: BLE001 - no hydra, or no run: the current directory is the only one
+        return None
+
+
+def shipped_checkpoint_dirs() -> List[Path]:
+    """The folders holding shipped checkpoints: ``checkpoints/`` inside the package, then at the repository root."""
+    pkg = Path(__file__).resolve().parent
+    return [base / sub for base in (pkg, pkg.parent) for sub in CHECKPOINT_DIRS]
+
+
+def _given_checkpoint(path: str, dirs: List[Path]) -> Path:
+    """The file a non-empty ``checkpoint_path`` names (see :func:`resolve_checkpoint_path`)."""
+    p = Path(path).expanduser()
+    if not p.is_absolute() and not p.is_file():  # relative to where the run started (hydra changes directory)
+        cwd = _hydra_original_cwd()
+        if cwd is not None and (cwd / p).is_file():
+            return cwd / p
+    if p.is_file() or p.parent != Path("."):
+        return p
+    for d in dirs:
+        if (d / p.name).is_file():
+            return d / p.name
+    return p
+
+
+def _default_checkpoint(dirs: List[Path]) -> Path:
+    """The default shipped checkpoint in ``dirs`` (see :func:`resolve_checkpoint_path`)."""
+    for d in dirs:
+        if not d.is_dir():
+            continue
+        named = [d / name for name in DEFAULT_CHECKPOINT_NAMES if (d / name).is_file()]
+        if named:
+            return named[0]
+        found = sorted(d.glob("*.pt"))
+        if len(found) == 1:
+            return found[0]
+        if found:
+            raise FileNotFoundError(f"several checkpoints in {d} ({[f.name for f in found]}) and none of "
+                                    f"{list(DEFAULT_CHECKPOINT_NAMES)}; set planner.pidimt.checkpoint_path")
+    raise FileNotFoundError(f"no shipped checkpoint found (searched {[str(d) for d in dirs]}); set "
+                            f"planner.pidimt.checkpoint_path")
+
+
+def resolve_checkpoint_path(path: Optional[str]) -> Path:
+    """The checkpoint file a planner loads.
+
+    * ``None`` / empty: the default shipped checkpoint: in :func:`shipped_checkpoint_dirs`, the first of
+      ``DEFAULT_CHECKPOINT_NAMES`` present, else the only ``*.pt`` there;
+    * a bare file name that is not a file in the working directory (``pidimt_small_synth_stage2.pt``): that
+      shipped checkpoint;
+    * anything else: the path itself (``~`` expanded; a relative path not found here is looked up in the
+      directory a hydra run started in); a missing file is reported by the loader.
+
+    :raises FileNotFoundError: naming the folders searched and what they hold.
+    """
+    dirs = shipped_checkpoint_dirs()
+    return _given_checkpoint(path, dirs) if path else _default_checkpoint(dirs)

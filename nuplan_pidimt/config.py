@@ -13,6 +13,9 @@ Glossary (paper symbol -> field):
 
 Presets: ``base`` is the paper's network; ``small`` trains on a 2-core CPU; the ablation presets are the rows of
 Tables 2 and 3 of the paper. See :func:`get_preset` and :data:`PRESETS`.
+
+Config classes with a dict form (:class:`ModelConfig`, the refinement's and the training's) share
+:class:`SerialisationMixin`.
 """
 from __future__ import annotations
 
@@ -21,11 +24,17 @@ import math
 import numbers
 import typing
 from dataclasses import dataclass, field
-from typing import Any, Dict, Mapping, Optional, Tuple
+from typing import Any, Dict, Mapping, Optional, Tuple, Type, TypeVar
 
 # Sub-path kinds a DiMT block can contain, in the order given by ModelConfig.block_order.
 SUBPATH_KINDS = ("mamba", "self_attn", "gated_mlp", "cross_attn", "moe", "mlp")
 FRAMES = ("ego", "route")  # FeatureConfig.frame
+# Std multiplier of the initial latent's future frames with which plans are sampled by default: the planner's
+# PiDiMTPlannerConfig.temperature and training-time validation (TrainConfig.val_temperature). 0: deterministic
+# plans, the better closed loop with the shipped checkpoints (docs/results.md); Diffusion Planner samples at 0.5.
+DEFAULT_TEMPERATURE = 0.0
+
+_C = TypeVar("_C", bound="SerialisationMixin")
 
 
 def _check(condition: bool, message: str) -> None:
@@ -67,6 +76,21 @@ def check_bool(owner: str, name: str, value: Any, optional: bool = False) -> Non
     """``owner.name`` must be ``True`` or ``False`` (or None when ``optional``): ``"yes"``, ``1`` are refused."""
     if not (isinstance(value, bool) or (optional and value is None)):
         raise ValueError(f"{owner}.{name} must be true or false{' or None' if optional else ''}, got {value!r}")
+
+
+class SerialisationMixin:
+    """``to_dict`` / ``from_dict`` of a (nested) config dataclass: plain dicts and lists in (YAML, JSON, a
+    checkpoint, hydra) and out. A class whose mapping needs more than field-by-field conversion (hydra's ``null``
+    for a section, say) overrides :meth:`from_dict` and calls this one."""
+
+    def to_dict(self) -> Dict[str, Any]:
+        """Plain nested dict (JSON/YAML-safe: tuples become lists); inverse of :meth:`from_dict`."""
+        return to_plain(self)
+
+    @classmethod
+    def from_dict(cls: Type[_C], d: Mapping[str, Any]) -> _C:
+        """Build from a nested mapping (:func:`dataclass_from_dict`); unknown keys raise a ValueError naming them."""
+        return dataclass_from_dict(cls, d)
 
 
 @dataclass(frozen=True)
@@ -208,11 +232,16 @@ class DiffusionConfig:
 
 @dataclass(frozen=True)
 class SamplerConfig:
-    """DPM-Solver++ defaults; ``steps`` and ``temperature`` are also call arguments of the sampler."""
+    """DPM-Solver++ defaults; ``steps`` and ``temperature`` are also call arguments of the sampler.
+
+    ``temperature`` is the model's own default, used only where :func:`nuplan_pidimt.inference.sample_plans` gets
+    none (``pidimt bench``, ``training.evaluate`` without ``--temperature``); checkpoints store it. The planner
+    and training-time validation sample at :data:`DEFAULT_TEMPERATURE` unless told otherwise.
+    """
 
     steps: int = 10
     order: int = 2
-    temperature: float = 0.5  # std multiplier of the initial latent over future frames
+    temperature: float = 0.5  # std multiplier of the initial latent over future frames (Diffusion Planner's)
     spacing: str = "logSNR"  # logSNR | time_uniform
 
     def __post_init__(self) -> None:
@@ -226,7 +255,7 @@ class SamplerConfig:
 
 @dataclass(frozen=True)
 class CollisionGuidanceConfig:
-    """Collision-avoidance constraint on the sampled ego plan (:mod:`nuplan_pidimt.physics.collision`).
+    """Collision-avoidance constraint on the sampled ego plan (:mod:`nuplan_pidimt.postprocess.collision`).
 
     A run-time sampler option, not part of the network: the checkpoint does not carry it. The defaults are the
     values measured best on the synthetic val split (README "Results"); ``planner=pidimt`` turns it on. Every
@@ -274,7 +303,7 @@ class CollisionGuidanceConfig:
 @dataclass(frozen=True)
 class SpeedSmoothingConfig:
     """Jerk-penalised re-timing of the final ego plan from the current speed and acceleration
-    (:mod:`nuplan_pidimt.physics.speed_profile`).
+    (:mod:`nuplan_pidimt.postprocess.speed_profile`).
 
     A run-time sampler option like :class:`CollisionGuidanceConfig` (the checkpoint does not carry it); the
     defaults are the values measured best on the synthetic val split (README "Results"). The path is
@@ -312,7 +341,7 @@ class SpeedSmoothingConfig:
 @dataclass(frozen=True)
 class CarriagewayConfig:
     """Lateral projection of the final ego plan onto the route's carriageway
-    (:mod:`nuplan_pidimt.physics.carriageway`).
+    (:mod:`nuplan_pidimt.postprocess.carriageway`).
 
     A run-time option like :class:`SpeedSmoothingConfig`: at every station of the plan the rear axle is kept
     between the outermost right and left boundaries of the route's lanes there, half the ego's width plus
@@ -384,7 +413,7 @@ class PHNNConfig:
 
 
 @dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(SerialisationMixin):
     """The whole Pi-DiMT network. ``block_order`` lists the sub-paths of every DiMT block, in order."""
 
     features: FeatureConfig = field(default_factory=FeatureConfig)
@@ -432,15 +461,6 @@ class ModelConfig:
     @property
     def uses_moe(self) -> bool:
         return "moe" in self.block_order
-
-    def to_dict(self) -> Dict[str, Any]:
-        """Plain nested dict (JSON/YAML-safe); inverse of :meth:`from_dict`."""
-        return to_plain(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "ModelConfig":
-        """Build from a nested mapping; unknown keys raise a ValueError naming them."""
-        return dataclass_from_dict(cls, d)
 
 
 def to_plain(value: Any) -> Any:
@@ -503,30 +523,27 @@ _SMALL = ModelConfig(
 # frame of the route's reference line, long lanes cut into 30 m pieces. Same parameters as the ego-frame preset.
 ROUTE_FEATURES = FeatureConfig(frame="route", lane_segment_m=30.0)
 
-# Table 2 / Table 3 rows of the paper as block orders (all on the base network).
+_NO_PHNN = dataclasses.replace(_BASE.phnn, enabled=False)
+
+# Table 2 / Table 3 rows of the paper as block orders (all on the base network); each network has one name.
 PRESETS: Dict[str, ModelConfig] = {
     "base": _BASE,
     "small": _SMALL,
     "base_route": _replace(_BASE, features=ROUTE_FEATURES),
     "small_route": _replace(_SMALL, features=ROUTE_FEATURES),
-    # Table 2 (ablation study)
-    "dit": _replace(_BASE, block_order=("self_attn", "gated_mlp", "cross_attn", "mlp"),
-                    phnn=dataclasses.replace(_BASE.phnn, enabled=False)),
-    "dit_moe": _replace(_BASE, block_order=("self_attn", "gated_mlp", "cross_attn", "moe"),
-                        phnn=dataclasses.replace(_BASE.phnn, enabled=False)),
-    "dimt_moe": _replace(_BASE, phnn=dataclasses.replace(_BASE.phnn, enabled=False)),
-    # Table 3 (block orders, PHNN off as in the table)
-    "order_sa_ca_moe": _replace(_BASE, block_order=("self_attn", "gated_mlp", "cross_attn", "moe"),
-                                phnn=dataclasses.replace(_BASE.phnn, enabled=False)),
+    # Table 2 (ablation study): DiT, + MoE, Mamba first + MoE (DiMT); `base` = + PHNN (Pi-DiMT). dit_moe and
+    # dimt_moe are also Table 3's SA-CA-MoE and Mamba-SA-CA-MoE orders, dimt_moe is also `base` without PHNN.
+    "dit": _replace(_BASE, block_order=("self_attn", "gated_mlp", "cross_attn", "mlp"), phnn=_NO_PHNN),
+    "dit_moe": _replace(_BASE, block_order=("self_attn", "gated_mlp", "cross_attn", "moe"), phnn=_NO_PHNN),
+    "dimt_moe": _replace(_BASE, phnn=_NO_PHNN),
+    # Table 3 (block orders, PHNN off as in the table), the orders not named above
     "order_sa_mamba_ca_moe": _replace(_BASE, block_order=("self_attn", "mamba", "gated_mlp", "cross_attn", "moe"),
-                                      phnn=dataclasses.replace(_BASE.phnn, enabled=False)),
+                                      phnn=_NO_PHNN),
     "order_sa_ca_mamba_moe": _replace(_BASE, block_order=("self_attn", "gated_mlp", "cross_attn", "mamba", "moe"),
-                                      phnn=dataclasses.replace(_BASE.phnn, enabled=False)),
-    "order_mamba_sa_ca_moe": _replace(_BASE, phnn=dataclasses.replace(_BASE.phnn, enabled=False)),
-    # single switches
+                                      phnn=_NO_PHNN),
+    # single switches (PHNN off: dimt_moe)
     "no_moe": _replace(_BASE, block_order=("mamba", "self_attn", "gated_mlp", "cross_attn", "mlp")),
     "no_mamba": _replace(_BASE, block_order=("self_attn", "gated_mlp", "cross_attn", "moe")),
-    "no_phnn": _replace(_BASE, phnn=dataclasses.replace(_BASE.phnn, enabled=False)),
 }
 
 

@@ -1,4 +1,4 @@
-"""Planning call of Pi-DiMT: encode once, DPM-Solver++ with the current-state clamp, PHNN guidance.
+"""Planning call of Pi-DiMT: encode once, DPM-Solver++ with the current-state clamp, then the post-processing.
 
 :func:`sample_plans` runs, as numbered steps (paper Sec. IV-B/IV-C):
 
@@ -6,15 +6,12 @@
 2. initial latent ``x_T`` [B, N, 1 + T, 4]: frame 0 = the exact normalised current state, future frames =
    ``temperature * N(0, I)`` (default ``SamplerConfig.temperature`` = 0.5);
 3. DPM-Solver++ (``SamplerConfig.order``, ``steps`` per call, log-SNR spacing) with a correction hook that
-   writes the current state back into frame 0 after every step;
+   writes the current state back into frame 0 after every step, and the post-processing's hook on every data
+   prediction (the in-solver collision constraint, when it has one);
 4. denormalise to physical units;
-5. PHNN guidance of the ego plan (when the model has one and ``use_phnn`` is not False);
-   with a ``collision`` constraint (:class:`~nuplan_pidimt.physics.collision.CollisionGuidance`), the ego row of
-   every data prediction in step 3 (``in_solver``) and the final plan after step 5 (``after_phnn``) are delayed
-   along their own path until they clear the predicted neighbours and static objects; a ``smoother``
-   (:class:`~nuplan_pidimt.physics.speed_profile.SpeedSmoother`) re-times the ego plan along its path from the
-   current speed and acceleration (braking onsets eased, never slower than the plan), and that eased plan is
-   kept where the final collision pass finds nothing in its way (otherwise the un-eased plan's pass is used);
+5. the post-processing (:class:`~nuplan_pidimt.postprocess.pipeline.PostProcessing`, its stages listed there):
+   the PHNN guidance of the ego plan (when the model has one and ``use_phnn`` is not False), the speed smoothing
+   and the collision acceptance;
 6. headings from (cos, sin) by atan2; invalid agents' rows are zeroed (padding is zero *and* masked).
 
 Gradients: the whole call runs under ``torch.no_grad()``; the PHNN switches gradients on itself where it needs
@@ -24,15 +21,14 @@ leaves inference mode locally for its autograd step (see :mod:`nuplan_pidimt.phy
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Mapping, Optional
+from typing import Any, Mapping, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
 
 from nuplan_pidimt.diffusion.sde import VPSDE
 from nuplan_pidimt.diffusion.solver import DPMSolverPP
-from nuplan_pidimt.physics.collision import CollisionGuidance
-from nuplan_pidimt.physics.speed_profile import SpeedSmoother
+from nuplan_pidimt.postprocess.pipeline import PostProcessing
 
 
 @dataclass
@@ -52,11 +48,44 @@ def _to_pose(state: Tensor) -> Tensor:
     return torch.cat([state[..., 0:2], torch.atan2(state[..., 3], state[..., 2]).unsqueeze(-1)], dim=-1)
 
 
+def _sampler_settings(cfg: Any, steps: Optional[int], temperature: Optional[float],
+                      order: Optional[int]) -> Tuple[int, float, int]:
+    """(steps, temperature, order): the arguments given, else the model's ``SamplerConfig``; checked."""
+    steps = cfg.sampler.steps if steps is None else int(steps)
+    temperature = cfg.sampler.temperature if temperature is None else float(temperature)
+    order = cfg.sampler.order if order is None else int(order)
+    if steps < 1:
+        raise ValueError(f"sample_plans: steps must be >= 1, got {steps}")
+    if temperature < 0:
+        raise ValueError(f"sample_plans: temperature must be >= 0, got {temperature}")
+    return steps, temperature, order
+
+
+def _phnn_stage(model: nn.Module, use_phnn: Optional[bool]) -> Optional[nn.Module]:
+    """The model's PHNN when it is to guide the plan (``use_phnn`` None: when the model has an enabled one)."""
+    phnn = getattr(model, "phnn", None)
+    available = phnn is not None and model.cfg.phnn.enabled
+    if use_phnn is None:
+        use_phnn = available
+    elif use_phnn and not available:
+        raise ValueError("sample_plans(use_phnn=True) but the model has no enabled PHNN module")
+    return phnn if use_phnn else None
+
+
+def _initial_latent(cur_n: Tensor, future_steps: int, temperature: float,
+                    generator: Optional[torch.Generator]) -> Tensor:
+    """[B, N, 1 + T, 4]: the normalised current state ``cur_n`` [B, N, 4], then ``temperature * N(0, I)``."""
+    b, n = cur_n.shape[:2]
+    gen_device = generator.device if generator is not None else cur_n.device
+    noise = torch.randn((b, n, future_steps, 4), generator=generator, device=gen_device, dtype=cur_n.dtype)
+    return torch.cat([cur_n.unsqueeze(2), temperature * noise.to(cur_n.device)], dim=2)
+
+
 def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[int] = None,
                  temperature: Optional[float] = None, generator: Optional[torch.Generator] = None,
                  use_phnn: Optional[bool] = None, order: Optional[int] = None,
-                 denoise_to_zero: bool = True, collision: Optional[CollisionGuidance] = None,
-                 smoother: Optional[SpeedSmoother] = None, fast: bool = True) -> PlanOutput:
+                 denoise_to_zero: bool = True, post: Optional[PostProcessing] = None,
+                 fast: bool = True) -> PlanOutput:
     """Sample one plan per scene (see the module docstring).
 
     :param model: a PiDiMT (``cfg``, ``normalizer``, ``phnn``, ``encode``, ``denoise``); put it in eval mode.
@@ -67,29 +96,17 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
     :param use_phnn: apply PHNN guidance (default: when the model has an enabled PHNN).
     :param order: DPM-Solver++ order (default ``cfg.sampler.order``).
     :param denoise_to_zero: return the data prediction at t_min (one extra network call).
-    :param collision: collision constraint on the ego plan (None: off); its config says where it applies.
-    :param smoother: jerk-penalised re-timing of the ego plan from the current speed and acceleration after the
-        PHNN (None: off); with a ``collision`` constraint, kept only for samples it finds clear (with the
-        smoother's ``accept_headway_s`` added to its headway), the others keep the un-eased plan.
+    :param post: the plan post-processing (collision constraint, speed smoothing; built once by the planner);
+        None: the PHNN guidance alone.
     :param fast: the inference fast path (default): with a model that has ``prepare_steps`` (PiDiMT), a fast
         context whose conditioning is computed once for all solver times (:mod:`nuplan_pidimt.model.pidimt`),
         and the collision constraint's scene work shared by all its passes. Same plans as ``fast=False`` (the
         reference path) to float rounding (``tests/test_fast_path.py``).
     """
     cfg = model.cfg
-    steps = cfg.sampler.steps if steps is None else int(steps)
-    temperature = cfg.sampler.temperature if temperature is None else float(temperature)
-    order = cfg.sampler.order if order is None else int(order)
-    if steps < 1:
-        raise ValueError(f"sample_plans: steps must be >= 1, got {steps}")
-    if temperature < 0:
-        raise ValueError(f"sample_plans: temperature must be >= 0, got {temperature}")
-    phnn = getattr(model, "phnn", None)
-    phnn_available = phnn is not None and cfg.phnn.enabled
-    if use_phnn is None:
-        use_phnn = phnn_available
-    elif use_phnn and not phnn_available:
-        raise ValueError("sample_plans(use_phnn=True) but the model has no enabled PHNN module")
+    steps, temperature, order = _sampler_settings(cfg, steps, temperature, order)
+    phnn = _phnn_stage(model, use_phnn)
+    post = PostProcessing() if post is None else post
     from nuplan_pidimt.model.pidimt import current_state
 
     with torch.no_grad():
@@ -98,12 +115,8 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
         ctx = model.encode(batch, fast=True) if prepare is not None else model.encode(batch)
         current = current_state(batch, cfg)  # [B, N, 4] physical
         cur_n = model.normalizer.normalize_state(current)  # [B, N, 4]
-        b, n = cur_n.shape[:2]
-        t_frames = cfg.features.future_steps
         # 2. initial latent: exact current state + temperature * N(0, I) on the future frames
-        gen_device = generator.device if generator is not None else cur_n.device
-        noise = torch.randn((b, n, t_frames, 4), generator=generator, device=gen_device, dtype=cur_n.dtype)
-        x_t = torch.cat([cur_n.unsqueeze(2), temperature * noise.to(cur_n.device)], dim=2)  # [B, N, 1 + T, 4]
+        x_t = _initial_latent(cur_n, cfg.features.future_steps, temperature, generator)  # [B, N, 1 + T, 4]
 
         def model_fn(x: Tensor, t: Tensor) -> Tensor:
             return model.denoise(x, t, ctx)
@@ -111,55 +124,25 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
         def clamp_current(x: Tensor) -> Tensor:  # initial_state_constraint: frame 0 := current state
             return torch.cat([cur_n.unsqueeze(2), x[:, :, 1:]], dim=2)
 
-        def constrain(x0: Tensor, t: Tensor) -> Tensor:  # collision constraint on the ego row, physical units
-            phys = model.normalizer.denormalize_state(clamp_current(x0))
-            ego, _ = collision.apply(phys[:, 0], batch, phys[:, 1:], ctx.agent_valid[:, 1:], fast=fast)
-            return torch.cat([model.normalizer.normalize_state(ego).unsqueeze(1), x0[:, 1:]], dim=1)
-
-        constrained = collision is not None and collision.cfg.enabled
-
-        # 3. DPM-Solver++
+        # 3. DPM-Solver++, the current-state clamp after every step, the post-processing's in-solver hook
         solver = DPMSolverPP(VPSDE.from_config(cfg.diffusion), objective=cfg.diffusion.objective, order=order,
                              spacing=cfg.sampler.spacing)
         if prepare is not None:
             prepare(ctx, solver.times(steps).tolist())
         x0 = solver.sample(model_fn, x_t, steps=steps, correction_fn=clamp_current, denoise_to_zero=denoise_to_zero,
-                           data_fn=constrain if constrained and collision.cfg.in_solver else None)
+                           data_fn=post.solver_hook(batch, ctx.agent_valid, model.normalizer, clamp_current, fast))
         # 4. physical units
         plans = model.normalizer.denormalize_state(x0)  # [B, N, 1 + T, 4]
         plans = torch.cat([current.unsqueeze(2), plans[:, :, 1:]], dim=2)  # frame 0 bit-exact in physical units
-        raw = plans
-        a_est = None
-        # 5. PHNN guidance of the ego (switches grad on itself where needed)
-        if use_phnn:
-            out = phnn(plans[:, 0], batch, ctx.pooled)
-            plans = torch.cat([out.trajectory.unsqueeze(1), plans[:, 1:]], dim=1)
-            a_est = out.a_est
-        ego, delay = plans[:, 0], None
-        eased = clear = None  # the smoothed ego plan, and [B] the samples that keep it
-        if smoother is not None and smoother.cfg.enabled:
-            eased = smoother.apply(ego, batch)
-            clear = torch.ones(ego.shape[0], dtype=torch.bool, device=ego.device)
-            if constrained:  # the eased plan only where it runs into nothing: braking for an obstacle stays
-                check = collision.variant(headway_s=collision.cfg.headway_s + smoother.cfg.accept_headway_s)
-                _, eased_delay = check.apply(eased, batch, plans[:, 1:], ctx.agent_valid[:, 1:], fast=fast)
-                clear = eased_delay.amax(-1) <= 0.0  # clear with more headway => clear with the constraint's
-        if constrained and collision.cfg.after_phnn:
-            if clear is None or not bool(clear.all()):  # the un-eased plan's pass, unless no sample needs it
-                ego, delay = collision.apply(ego, batch, plans[:, 1:], ctx.agent_valid[:, 1:], fast=fast)
-            else:
-                delay = torch.zeros_like(ego[:, 1:, 0])
-        if eased is not None:
-            ego = torch.where(clear[:, None, None], eased, ego)
-            delay = None if delay is None else torch.where(clear[:, None], torch.zeros_like(delay), delay)
-        plans = torch.cat([ego.unsqueeze(1), plans[:, 1:]], dim=1)
+        # 5. post-processing: PHNN guidance, speed smoothing, collision acceptance
+        done = post(plans, batch, ctx.agent_valid, ctx.pooled, phnn=phnn, fast=fast)
         # 6. poses, invalid rows zeroed
         valid = ctx.agent_valid  # [B, N]
         vf = valid.to(plans.dtype)[..., None, None]
-        traj = _to_pose(plans[:, :, 1:]) * vf  # [B, N, T, 3]
-        raw_traj = _to_pose(raw[:, :, 1:]) * vf
-    return PlanOutput(trajectories=traj, ego=traj[:, 0], raw_trajectories=raw_traj, a_est=a_est, agent_valid=valid,
-                      collision_delay=delay)
+        traj = _to_pose(done.plans[:, :, 1:]) * vf  # [B, N, T, 3]
+        raw_traj = _to_pose(plans[:, :, 1:]) * vf
+    return PlanOutput(trajectories=traj, ego=traj[:, 0], raw_trajectories=raw_traj, a_est=done.a_est,
+                      agent_valid=valid, collision_delay=done.collision_delay)
 
 
 __all__ = ["PlanOutput", "sample_plans"]

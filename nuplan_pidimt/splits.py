@@ -203,6 +203,31 @@ def _tokens(raw_value: Any, where: str) -> Optional[List[Any]]:
 
 def load_filter(path: Path, log_names: str = "resolve") -> Tuple[Dict[str, Any], List[str]]:
     """Read and check one scenario-filter YAML: (normalised filter, notes). Raises :class:`SplitError`."""
+    data, raw = _read_filter_yaml(path)
+    _check_filter_fields(path, data)
+    notes: List[str] = []
+    out: Dict[str, Any] = {"_target_": SCENARIO_FILTER_TARGET, "_convert_": "all"}
+    for key in FIELDS:
+        if key not in data:
+            continue
+        value = data[key]
+        if key == "scenario_tokens":
+            value = _tokens(raw.get(key), f"{path}: scenario_tokens")
+        elif key == "log_names" and isinstance(value, str):
+            value = _splitter_log_names(path, value, log_names, notes)
+        else:
+            _check_field_type(path, key, value)
+        out[key] = value
+    left = _find_interpolations(out, "filter")
+    if left:
+        where, what = left[0]
+        raise SplitError(f"{path}: cannot resolve the interpolation {what!r} ({where.split('.', 1)[-1]}); replace it "
+                         f"with its value in a copy of the file")
+    return out, notes
+
+
+def _read_filter_yaml(path: Path) -> Tuple[Any, Any]:
+    """The file read twice: with YAML's safe loader and with its BaseLoader (every scalar a string)."""
     import yaml
 
     if not path.is_file():
@@ -213,6 +238,11 @@ def load_filter(path: Path, log_names: str = "resolve") -> Tuple[Dict[str, Any],
         raw = yaml.load(text, Loader=yaml.BaseLoader)
     except yaml.YAMLError as exc:
         raise SplitError(f"{path}: not valid YAML ({str(exc).splitlines()[0]})") from None
+    return data, raw
+
+
+def _check_filter_fields(path: Path, data: Any) -> None:
+    """A mapping with the ScenarioFilter ``_target_``, its required fields and no unknown one."""
     if not isinstance(data, dict):
         raise SplitError(f"{path}: not a mapping; a scenario filter is a YAML mapping with "
                          f"_target_: {SCENARIO_FILTER_TARGET}")
@@ -225,41 +255,34 @@ def load_filter(path: Path, log_names: str = "resolve") -> Tuple[Dict[str, Any],
     missing = [k for k in REQUIRED_FIELDS if k not in data]
     if missing:
         raise SplitError(f"{path}: missing ScenarioFilter field(s) {missing}")
-    notes: List[str] = []
-    out: Dict[str, Any] = {"_target_": SCENARIO_FILTER_TARGET, "_convert_": "all"}
-    for key in FIELDS:
-        if key not in data:
-            continue
-        value = data[key]
-        if key == "scenario_tokens":
-            value = _tokens(raw.get(key), f"{path}: scenario_tokens")
-        elif key == "log_names" and isinstance(value, str):
-            m = SPLITTER_RE.match(value.strip())
-            if not m:
-                raise SplitError(f"{path}: log_names is {value!r}: only a list, null or ${{splitter.log_splits.X}} "
-                                 f"can be read")
-            logs = _devkit_log_split(m.group(1)) if log_names == "resolve" else None
-            if logs is None:
-                why = "--log-names drop" if log_names != "resolve" else "the devkit is not installed"
-                notes.append(f"log_names {value} dropped ({why}): the tokens select the scenarios either way")
-            else:
-                notes.append(f"log_names {value} resolved from the devkit's splitter: {len(logs)} logs")
-            value = logs
-        elif key in ("scenario_types", "log_names", "map_names") and value is not None:
-            if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
-                raise SplitError(f"{path}: {key} must be a list of names or null, got {value!r}")
-        elif key in ("expand_scenarios", "remove_invalid_goals", "shuffle") and value is not None:
-            if not isinstance(value, bool):
-                raise SplitError(f"{path}: {key} must be true/false, got {value!r}")
-        elif key == "num_scenarios_per_type" and value is not None and not isinstance(value, int):
-            raise SplitError(f"{path}: num_scenarios_per_type must be an integer or null, got {value!r}")
-        out[key] = value
-    left = _find_interpolations(out, "filter")
-    if left:
-        where, what = left[0]
-        raise SplitError(f"{path}: cannot resolve the interpolation {what!r} ({where.split('.', 1)[-1]}); replace it "
-                         f"with its value in a copy of the file")
-    return out, notes
+
+
+def _splitter_log_names(path: Path, value: str, log_names: str, notes: List[str]) -> Optional[List[str]]:
+    """``log_names: ${splitter.log_splits.X}`` resolved from the devkit's splitter (``log_names="resolve"``, when
+    the devkit is installed) or dropped (None); a note on which is added to ``notes``."""
+    m = SPLITTER_RE.match(value.strip())
+    if not m:
+        raise SplitError(f"{path}: log_names is {value!r}: only a list, null or ${{splitter.log_splits.X}} "
+                         f"can be read")
+    logs = _devkit_log_split(m.group(1)) if log_names == "resolve" else None
+    if logs is None:
+        why = "--log-names drop" if log_names != "resolve" else "the devkit is not installed"
+        notes.append(f"log_names {value} dropped ({why}): the tokens select the scenarios either way")
+    else:
+        notes.append(f"log_names {value} resolved from the devkit's splitter: {len(logs)} logs")
+    return logs
+
+
+def _check_field_type(path: Path, key: str, value: Any) -> None:
+    """Name lists are lists of strings, flags booleans, ``num_scenarios_per_type`` an integer (each or null)."""
+    if key in ("scenario_types", "log_names", "map_names") and value is not None:
+        if not isinstance(value, list) or not all(isinstance(v, str) for v in value):
+            raise SplitError(f"{path}: {key} must be a list of names or null, got {value!r}")
+    elif key in ("expand_scenarios", "remove_invalid_goals", "shuffle") and value is not None:
+        if not isinstance(value, bool):
+            raise SplitError(f"{path}: {key} must be true/false, got {value!r}")
+    elif key == "num_scenarios_per_type" and value is not None and not isinstance(value, int):
+        raise SplitError(f"{path}: num_scenarios_per_type must be an integer or null, got {value!r}")
 
 
 def check_known(name: str, flt: Dict[str, Any], path: Path) -> None:

@@ -5,7 +5,7 @@ import pytest
 from nuplan_pidimt.config import CarriagewayConfig, FeatureConfig
 from nuplan_pidimt.features.raw import EgoTrack, ObjectFrame, RawScene
 from nuplan_pidimt.features.route_frame import RouteFrame
-from nuplan_pidimt.physics.carriageway import Bounds, CarriagewayProjection, carriageway_bounds, lane_bounds, \
+from nuplan_pidimt.postprocess.carriageway import Bounds, CarriagewayProjection, carriageway_bounds, lane_bounds, \
     project_path
 
 from test_route_frame import lane, straight  # the hand-made roads of the route-frame tests

@@ -135,3 +135,59 @@ def test_a_key_missing_from_either_set_of_weights_fails_to_load(tmp_path: Path, 
     for use_ema in (True, False):
         with pytest.raises(CheckpointError, match=f"weights \\({damaged}\\) do not match.*missing keys"):
             build_model(dataclasses.replace(ckpt, **{damaged: weights}), use_ema=use_ema)
+
+
+# --- which file a planner's checkpoint_path names (nuplan_pidimt.checkpoint.resolve_checkpoint_path) -------------
+def test_checkpoint_path_resolution(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """null -> the default shipped file even with several shipped; a bare shipped name -> that file; a path or an
+    unknown bare name -> itself (the loader then names the missing file)."""
+    from nuplan_pidimt import checkpoint as ckpt_mod
+
+    shipped = tmp_path / "pkg" / "checkpoints"
+    shipped.mkdir(parents=True)
+    for name in ("pidimt_small_route_synth.pt", "pidimt_small_synth.pt", "pidimt_small_synth_stage2.pt"):
+        (shipped / name).write_bytes(b"x")
+    monkeypatch.setattr(ckpt_mod, "shipped_checkpoint_dirs", lambda: [shipped, tmp_path / "root" / "checkpoints"])
+    monkeypatch.chdir(tmp_path)
+    resolve = ckpt_mod.resolve_checkpoint_path
+    assert resolve(None) == resolve("") == shipped / "pidimt_small_route_synth.pt"
+    assert resolve("pidimt_small_synth_stage2.pt") == shipped / "pidimt_small_synth_stage2.pt"
+    assert resolve("sub/pidimt_small_synth_stage2.pt") == Path("sub/pidimt_small_synth_stage2.pt")
+    assert resolve("unknown.pt") == Path("unknown.pt")
+    (tmp_path / "local.pt").write_bytes(b"x")
+    assert resolve("local.pt") == Path("local.pt")  # a file in the working directory wins
+    (shipped / "pidimt_small_route_synth.pt").unlink()
+    (shipped / "other.pt").write_bytes(b"x")
+    with pytest.raises(FileNotFoundError, match="several checkpoints.*set planner.pidimt.checkpoint_path"):
+        resolve(None)
+    for f in shipped.glob("*.pt"):
+        f.unlink()
+    (shipped / "only.pt").write_bytes(b"x")
+    assert resolve(None) == shipped / "only.pt"  # the one checkpoint there
+    (shipped / "only.pt").unlink()
+    with pytest.raises(FileNotFoundError, match="no shipped checkpoint found"):
+        resolve(None)
+
+
+def test_relative_path_is_found_where_the_hydra_run_started(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from nuplan_pidimt import checkpoint as ckpt_mod
+
+    start = tmp_path / "start"
+    (start / "runs").mkdir(parents=True)
+    (start / "runs" / "m.pt").write_bytes(b"x")
+    (tmp_path / "out").mkdir()
+    monkeypatch.chdir(tmp_path / "out")  # the devkit's scripts change into their output folder
+    monkeypatch.setattr(ckpt_mod, "_hydra_original_cwd", lambda: start)
+    assert ckpt_mod.resolve_checkpoint_path("runs/m.pt") == start / "runs" / "m.pt"
+    assert ckpt_mod.resolve_checkpoint_path("runs/other.pt") == Path("runs/other.pt")
+
+
+def test_default_checkpoint_names_are_shipped_files() -> None:
+    from nuplan_pidimt.checkpoint import DEFAULT_CHECKPOINT_NAMES, resolve_checkpoint_path, shipped_checkpoint_dirs
+
+    import nuplan_pidimt
+
+    package_dir = shipped_checkpoint_dirs()[0]
+    assert package_dir == Path(nuplan_pidimt.__file__).resolve().parent / "checkpoints"
+    assert DEFAULT_CHECKPOINT_NAMES and all((package_dir / n).is_file() for n in DEFAULT_CHECKPOINT_NAMES)
+    assert resolve_checkpoint_path(None) == package_dir / DEFAULT_CHECKPOINT_NAMES[0]

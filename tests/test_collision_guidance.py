@@ -1,4 +1,4 @@
-"""Collision constraint (physics.collision): hand-computed stop points, what it must leave alone, sampler wiring."""
+"""Collision constraint (postprocess.collision): hand-computed stop points, what it must leave alone, sampler wiring."""
 from __future__ import annotations
 
 import math
@@ -9,7 +9,8 @@ import torch
 from nuplan_pidimt.config import CollisionGuidanceConfig, FeatureConfig
 from nuplan_pidimt.diffusion.sde import VPSDE
 from nuplan_pidimt.diffusion.solver import DPMSolverPP
-from nuplan_pidimt.physics.collision import CollisionGuidance, box_circles, delay_profile, retime
+from nuplan_pidimt.postprocess.collision import CollisionGuidance, box_circles, delay_profile, retime
+from nuplan_pidimt.postprocess.pipeline import PostProcessing
 from nuplan_pidimt.schema import AgentChannel, StaticChannel
 
 FEAT = FeatureConfig(future_steps=80, num_neighbors=6, num_predicted_neighbors=2, num_static_objects=2)
@@ -221,18 +222,18 @@ def test_sample_plans_applies_it_in_the_solver_and_after_phnn() -> None:
     batch = lone_ego(make_batch())
     g = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0, max_accel_mps2=None), TINY)
     off = sample_plans(model, batch, steps=3)
-    on = sample_plans(model, batch, steps=3, collision=g)
+    on = sample_plans(model, batch, steps=3, post=PostProcessing(collision=g))
     assert torch.equal(on.ego, off.ego)  # nothing in the way: bit-identical
     assert on.collision_delay is not None and float(on.collision_delay.abs().max()) == 0.0
     # a cone 9 m ahead: every sample stops before it, also after the PHNN re-timed the first frames
     put_cone(batch, 9.0)
-    on = sample_plans(model, batch, steps=3, collision=g)
+    on = sample_plans(model, batch, steps=3, post=PostProcessing(collision=g))
     front = OFFSET + EGO_L / 2
     assert float(on.ego[..., 0].max()) <= 9.0 - 0.25 - front + 1e-4
     assert float(off.ego[..., 0].max()) > 9.0
     only_solver = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0, max_accel_mps2=None,
                                                             after_phnn=False), TINY)
-    assert sample_plans(model, batch, steps=3, collision=only_solver).collision_delay is None
+    assert sample_plans(model, batch, steps=3, post=PostProcessing(collision=only_solver)).collision_delay is None
 
 
 def test_constant_velocity_copy_of_the_decoded_neighbours() -> None:
@@ -281,7 +282,7 @@ def test_acceleration_cap_from_the_current_speed() -> None:
 
 def test_near_path_prefilter_changes_nothing(monkeypatch) -> None:
     """The cheap pre-filter only skips obstacles that cannot block the path: same plans as checking them all."""
-    import nuplan_pidimt.physics.collision as collision
+    import nuplan_pidimt.postprocess.collision as collision
 
     gen = torch.Generator().manual_seed(0)
     g = guidance(margin_m=1.0, horizon_s=8.0)
@@ -362,7 +363,7 @@ def crowd_scene(seed: int):
 
 def reference_obstacles(g: CollisionGuidance, batch, neighbours, neighbours_valid):
     """CollisionGuidance.obstacles before the crowd work: box_circles on every time of every box, then transposed."""
-    from nuplan_pidimt.physics.phnn import unit_vector
+    from nuplan_pidimt.geometry.path import unit_vector
 
     cfg, f, tc = g.cfg, g.features, g.num_frames
     past, past_mask = batch["agents_past"], batch["agents_past_mask"]
@@ -404,7 +405,7 @@ def reference_obstacles(g: CollisionGuidance, batch, neighbours, neighbours_vali
 def test_crowd_plans_are_those_of_pairing_every_obstacle(seed: int, monkeypatch) -> None:
     """A crowd of 300 agents: the pre-filtered constraint gives the plans of the unfiltered one (every obstacle
     paired with every path pose, obstacles built box by box and time by time)."""
-    import nuplan_pidimt.physics.collision as collision
+    import nuplan_pidimt.postprocess.collision as collision
 
     plan, batch, nb, valid = crowd_scene(seed)
     g = CollisionGuidance(CollisionGuidanceConfig(enabled=True), CROWD)
@@ -426,7 +427,7 @@ def test_crowd_plans_are_those_of_pairing_every_obstacle(seed: int, monkeypatch)
 def test_crowd_pairs_only_the_obstacles_the_plan_runs_into(monkeypatch) -> None:
     """The pose x time pairing (path_bounds) sees the few obstacles the plan runs into, not the crowd: its cost
     no longer grows with the number of agents in range."""
-    import nuplan_pidimt.physics.collision as collision
+    import nuplan_pidimt.postprocess.collision as collision
 
     seen, run_into = [], []
     real = collision.path_bounds

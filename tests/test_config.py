@@ -20,11 +20,22 @@ def test_base_preset_is_the_paper() -> None:
 def test_ablation_presets_switch_one_thing() -> None:
     assert not get_preset("no_moe").uses_moe and get_preset("no_moe").uses_mamba
     assert not get_preset("no_mamba").uses_mamba and get_preset("no_mamba").uses_moe
-    assert not get_preset("no_phnn").phnn.enabled
+    assert get_preset("dimt_moe") == dataclasses.replace(get_preset("base"), phnn=dataclasses.replace(
+        get_preset("base").phnn, enabled=False))  # base without PHNN
     assert get_preset("dit").block_order == ("self_attn", "gated_mlp", "cross_attn", "mlp")
+    assert get_preset("dit_moe").block_order == ("self_attn", "gated_mlp", "cross_attn", "moe")  # Table 3 SA-CA-MoE
     orders = {get_preset(n).block_order.index("mamba") for n in
-              ("order_sa_mamba_ca_moe", "order_sa_ca_mamba_moe", "order_mamba_sa_ca_moe")}
+              ("order_sa_mamba_ca_moe", "order_sa_ca_mamba_moe", "dimt_moe")}
     assert orders == {0, 1, 3}
+
+
+def test_every_preset_is_a_different_network() -> None:
+    names = sorted(PRESETS)
+    same = [(a, b) for i, a in enumerate(names) for b in names[i + 1:] if PRESETS[a] == PRESETS[b]]
+    assert not same, same
+    for gone in ("order_sa_ca_moe", "order_mamba_sa_ca_moe", "no_phnn"):  # the duplicate names removed
+        with pytest.raises(ValueError, match="unknown model preset"):
+            get_preset(gone)
 
 
 @pytest.mark.parametrize("name", sorted(PRESETS))
@@ -133,3 +144,38 @@ def test_check_number_helper() -> None:
     check_bool("X", "b", None, optional=True)
     with pytest.raises(ValueError, match=r"X\.b must be true or false, got 'yes'"):
         check_bool("X", "b", "yes")
+
+
+# --- one serialisation mixin, one temperature default -----------------------------------------------------------
+def test_config_classes_with_a_dict_form_share_the_mixin() -> None:
+    from nuplan_pidimt.config import SerialisationMixin
+    from nuplan_pidimt.refine.config import RefineConfig
+    from nuplan_pidimt.training.train_config import TrainConfig
+
+    for cls in (ModelConfig, RefineConfig, TrainConfig):
+        assert issubclass(cls, SerialisationMixin), cls
+        assert "to_dict" not in vars(cls), cls  # not copied per class
+    assert "from_dict" not in vars(ModelConfig) and "from_dict" not in vars(RefineConfig)
+    refine = RefineConfig(mode="refine_only", tie_tolerance=0.1)
+    assert RefineConfig.from_dict(refine.to_dict()) == refine
+    train = TrainConfig.from_dict({"output_dir": "/o", "model_overrides": {"moe": {"top_k": 1}}})
+    assert TrainConfig.from_dict(train.to_dict()) == train
+
+
+def test_refine_config_has_no_forecast_option() -> None:
+    from nuplan_pidimt.refine.config import RefineConfig
+
+    with pytest.raises(ValueError, match=r"unknown key\(s\) \['forecast'\]"):
+        RefineConfig.from_dict({"forecast": "predictions"})
+
+
+def test_validation_samples_at_the_planner_default_temperature() -> None:
+    from nuplan_pidimt.config import DEFAULT_TEMPERATURE, SamplerConfig
+    from nuplan_pidimt.training.train_config import TrainConfig
+
+    assert DEFAULT_TEMPERATURE == 0.0
+    assert TrainConfig(output_dir="/o").val_temperature == DEFAULT_TEMPERATURE
+    assert TrainConfig.from_dict({"output_dir": "/o", "val_temperature": None}).val_temperature == DEFAULT_TEMPERATURE
+    assert TrainConfig(output_dir="/o", val_temperature=0.5).val_temperature == 0.5
+    # the model's own sampler default stays (checkpoints store it; sample_plans without a temperature reads it)
+    assert SamplerConfig().temperature == 0.5

@@ -19,9 +19,10 @@ from nuplan_pidimt.model.mamba import Mamba
 from nuplan_pidimt.model.moe import HybridMoE
 from nuplan_pidimt.model.pidimt import PiDiMT
 from nuplan_pidimt.model.testing import randomize_zero_init, tiny_config
-from nuplan_pidimt.physics import collision
-from nuplan_pidimt.physics.collision import CollisionGuidance
-from nuplan_pidimt.physics.speed_profile import SpeedSmoother
+from nuplan_pidimt.postprocess import collision
+from nuplan_pidimt.postprocess.collision import CollisionGuidance
+from nuplan_pidimt.postprocess.pipeline import PostProcessing
+from nuplan_pidimt.postprocess.speed_profile import SpeedSmoother
 from nuplan_pidimt.schema import random_batch
 
 CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
@@ -42,8 +43,8 @@ def _plans(model: PiDiMT, batch, fast: bool, constraint: bool, smoothing: bool):
     guard = CollisionGuidance(CollisionGuidanceConfig(enabled=True), f) if constraint else None
     smoother = SpeedSmoother(SpeedSmoothingConfig(enabled=True), f) if smoothing else None
     with torch.no_grad():
-        return sample_plans(model, batch, generator=torch.Generator().manual_seed(3), collision=guard,
-                            smoother=smoother, fast=fast)
+        return sample_plans(model, batch, generator=torch.Generator().manual_seed(3),
+                            post=PostProcessing(collision=guard, smoother=smoother), fast=fast)
 
 
 @pytest.mark.parametrize("which", ["small_route", "small", "base"])

@@ -11,8 +11,9 @@ import torch
 from nuplan_pidimt.config import FeatureConfig
 from nuplan_pidimt.features.builder import build_features, build_targets, collate, select_agents, \
     select_nearest_with_cap
-from nuplan_pidimt.features.geometry import match_timestamps, point_polyline_distance, points_to_local, \
-    poses_to_global, poses_to_local, resample_polyline, wrap_angle
+from nuplan_pidimt.features.geometry import match_timestamps, point_polyline_distance
+from nuplan_pidimt.geometry.planar import points_to_local, poses_to_global, poses_to_local, resample_by_count, \
+    wrap_angle
 from nuplan_pidimt.features.raw import AgentKind, EgoTrack, MapLane, ObjectFrame, RawFuture, RawScene, \
     StaticKind, TrafficLight
 from nuplan_pidimt.schema import AgentChannel, LaneChannel, StaticChannel, expected_shapes, \
@@ -69,13 +70,13 @@ def test_frame_transform_of_a_known_pose():
 
 def test_resampling_by_arc_length_hand_computed():
     # L-shape of length 3 + 4 = 7 -> 8 points one metre apart, across the corner
-    out = resample_polyline([[0, 0], [3, 0], [3, 4]], 8)
+    out = resample_by_count([[0, 0], [3, 0], [3, 4]], 8)
     np.testing.assert_allclose(out, [[0, 0], [1, 0], [2, 0], [3, 0], [3, 1], [3, 2], [3, 3], [3, 4]], atol=1e-12)
     # duplicate points are ignored; a degenerate line repeats its point
-    np.testing.assert_allclose(resample_polyline([[0, 0], [0, 0], [2, 0]], 3), [[0, 0], [1, 0], [2, 0]])
-    np.testing.assert_allclose(resample_polyline([[1, 1]], 2), [[1, 1], [1, 1]])
+    np.testing.assert_allclose(resample_by_count([[0, 0], [0, 0], [2, 0]], 3), [[0, 0], [1, 0], [2, 0]])
+    np.testing.assert_allclose(resample_by_count([[1, 1]], 2), [[1, 1], [1, 1]])
     with pytest.raises(ValueError, match="empty"):
-        resample_polyline(np.zeros((0, 2)), 3)
+        resample_by_count(np.zeros((0, 2)), 3)
 
 
 def test_point_polyline_distance_uses_segments():

@@ -227,7 +227,7 @@ def test_phnn_built_when_enabled_and_available():
         assert model.phnn is None
     else:
         assert model.phnn is not None
-    assert _model("no_phnn").phnn is None
+    assert _model("dimt_moe").phnn is None
 
 
 def test_training_mode_backward_reaches_all_parameters():

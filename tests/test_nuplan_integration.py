@@ -38,6 +38,7 @@ from nuplan_pidimt.features.builder import build_features  # noqa: E402
 from nuplan_pidimt.model.pidimt import PiDiMT  # noqa: E402
 from nuplan_pidimt.nuplan.feature_builder import corrected_route, raw_scene_from_scenario, \
     raw_scene_from_simulation, targets_from_scenario  # noqa: E402
+from nuplan_pidimt.nuplan.map_reader import MapReader  # noqa: E402
 from nuplan_pidimt.nuplan.planner import PiDiMTPlanner  # noqa: E402
 
 pytestmark = pytest.mark.devkit
@@ -136,7 +137,8 @@ def test_scenario_and_simulation_paths_give_identical_features(scenario, iterati
 
     inp = PlannerInput(SimulationIteration(scenario.get_time_point(iteration), iteration), buf,
                        list(scenario.get_traffic_light_status_at_iteration(iteration)))
-    from_sim = build_features(raw_scene_from_simulation(inp, init, cfg, route, lane_cache={}), cfg)
+    reader = MapReader(init.map_api)  # the planner's one lane cache
+    from_sim = build_features(raw_scene_from_simulation(inp, init, cfg, route, map_reader=reader), cfg)
 
     assert set(from_scenario) == set(from_sim)
     for key in from_scenario:

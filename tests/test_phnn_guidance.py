@@ -8,8 +8,8 @@ import pytest
 import torch
 
 from nuplan_pidimt.config import FeatureConfig, PHNNConfig
-from nuplan_pidimt.physics.phnn import (PortHamiltonianGuidance, future_accel_target, interpolate_path,
-                                        window_mean_accel)
+from nuplan_pidimt.geometry.path import interpolate_path
+from nuplan_pidimt.physics.phnn import PortHamiltonianGuidance, future_accel_target, window_mean_accel
 from nuplan_pidimt.schema import AgentChannel
 
 FEAT = FeatureConfig(past_frames=8, future_steps=12, num_neighbors=2, num_predicted_neighbors=1,
@@ -265,7 +265,7 @@ def test_remainder_modes() -> None:
 
 
 def test_kinematic_path_projection_hand_computed() -> None:
-    from nuplan_pidimt.physics.phnn import kinematic_path
+    from nuplan_pidimt.geometry.path import kinematic_path
 
     r = 5.0
     xy = torch.tensor([[[0.0, 0.0], [1.0, 0.3], [0.5, -0.05], [2.0, -2.0], [6.0, 3.0], [4.0, 4.0]]])

@@ -23,7 +23,7 @@ from nuplan.planning.simulation.simulation_time_controller.simulation_iteration 
 from nuplan_pidimt.checkpoint import Checkpoint, CheckpointError, save_checkpoint  # noqa: E402
 from nuplan_pidimt.config import get_preset  # noqa: E402
 from nuplan_pidimt.model.pidimt import PiDiMT  # noqa: E402
-from nuplan_pidimt.nuplan.planner import PiDiMTPlanner, PiDiMTPlannerConfig  # noqa: E402
+from nuplan_pidimt.nuplan.planner import PiDiMTPlanner, PiDiMTPlannerConfig, PlannerMode  # noqa: E402
 
 pytestmark = pytest.mark.devkit
 
@@ -151,54 +151,71 @@ def test_model_path_is_deterministic_per_seed(tmp_path, monkeypatch):
     assert np.all(np.isfinite(runs[0])) and runs[0].shape == (81, 3)
 
 
-def test_planner_config_defaults_match_yaml():
-    import yaml
-    from pathlib import Path
+def test_one_mode_selects_model_and_refinement():
+    """mode is the one switch: model (no refinement), model_refine, refine_only; the refinement's own mode follows
+    it, and a refinement setting with mode=model is refused rather than ignored."""
+    from nuplan_pidimt.nuplan.refine_adapter import RefineAdapterConfig
+    from nuplan_pidimt.refine.config import RefineConfig
 
-    import nuplan_pidimt
+    model = PiDiMTPlannerConfig()
+    assert model.mode is PlannerMode.MODEL and model.mode == "model" and model.refine is None
+    assert not model.refine_enabled and model.refine_adapter is None and model.mode.uses_model
+    refined = PiDiMTPlannerConfig(mode="model_refine", refine={"tie_tolerance": 0.02})
+    assert refined.mode is PlannerMode.MODEL_REFINE and refined.refine_enabled and refined.mode.uses_model
+    assert refined.refine == RefineConfig(mode="refine", tie_tolerance=0.02)
+    assert refined.refine_adapter == RefineAdapterConfig()
+    rules = PiDiMTPlannerConfig(mode="refine_only", refine_adapter={"map_radius_m": 60.0})
+    assert rules.refine == RefineConfig(mode="refine_only") and not rules.mode.uses_model
+    assert rules.refine_adapter == RefineAdapterConfig(map_radius_m=60.0)
+    assert PiDiMTPlannerConfig(mode="model_refine", refine=RefineConfig(tie_tolerance=0.1)).refine.tie_tolerance == 0.1
+    assert PiDiMTPlannerConfig(refine={}).refine is None  # an empty block sets nothing
+    names = {m: PiDiMTPlanner(mode=m.value)._cfg.mode.planner_name for m in PlannerMode}
+    assert [PiDiMTPlanner(mode=m.value).name() for m in PlannerMode] == list(names.values()) == \
+        ["PiDiMTPlanner", "PiDiMTRefinePlanner", "PiDiMTRefineOnlyPlanner"]
 
-    y = yaml.safe_load((Path(nuplan_pidimt.__file__).parent / "config_pkg" / "planner" / "pidimt.yaml").read_text())
-    assert list(y) == ["pidimt"]
-    fields = {k: v for k, v in y["pidimt"].items() if not k.startswith("_")}
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"mode": "model", "refine": {"tie_tolerance": 0.02}}, r"refine is set but mode=model .*model_refine"),
+    ({"mode": "model", "refine_adapter": {"map_radius_m": 60.0}}, r"refine_adapter is set but mode=model"),
+    ({"mode": "model_refine", "refine": {"enabled": True}}, r"refine\.enabled is no longer a setting.*mode=model"),
+    ({"mode": "refine_only", "refine": {"mode": "refine_only"}}, r"refine\.mode is no longer a setting.*refine_only"),
+    ({"mode": "model_refine", "refine": {"adapter": {}}}, r"refine\.adapter .*refine_adapter"),
+    ({"mode": "model_refine", "refine": {"forecast": "predictions"}}, r"refine: .*unknown key.*forecast"),
+    ({"mode": "model_refine", "refine": {"tie_tolerance": 2.0}}, r"refine: .*tie_tolerance"),
+    ({"mode": "refine_only", "refine_adapter": {"map_radius_m": -1.0}}, r"refine_adapter: .*positive"),
+    ({"mode": "refine", "refine": None}, r"mode must be one of \('model', 'model_refine', 'refine_only'\)"),
+    ({"mode": "refine_only", "refine": "on"}, r"refine must be a mapping"),
+])
+def test_old_or_contradictory_mode_settings_fail_naming_the_new_key(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        PiDiMTPlannerConfig(**kwargs)
+
+
+def test_contradictory_typed_refine_config_is_refused():
+    from nuplan_pidimt.refine.config import RefineConfig
+
+    with pytest.raises(ValueError, match="refine.mode='refine' contradicts mode=refine_only"):
+        PiDiMTPlannerConfig(mode="refine_only", refine=RefineConfig())
+
+
+def test_sub_configs_are_typed_at_construction():
+    """Hydra's mappings become the sub-config dataclasses (None when off); an instance is kept; replace works."""
+    import dataclasses
+
+    from nuplan_pidimt.config import DEFAULT_TEMPERATURE, CarriagewayConfig, CollisionGuidanceConfig, \
+        SpeedSmoothingConfig
+
     default = PiDiMTPlannerConfig()
-    for k, v in fields.items():
-        assert getattr(default, k) == v, k
-
-
-def test_checkpoint_path_resolution(tmp_path, monkeypatch) -> None:
-    """null -> the default shipped file even with several shipped; a bare shipped name -> that file; a path or an
-    unknown bare name -> itself (the loader then names the missing file)."""
-    from nuplan_pidimt.nuplan import planner as planner_mod
-
-    shipped = tmp_path / "pkg" / "checkpoints"
-    shipped.mkdir(parents=True)
-    for name in ("pidimt_small_route_synth.pt", "pidimt_small_synth.pt", "pidimt_small_synth_stage2.pt"):
-        (shipped / name).write_bytes(b"x")
-    monkeypatch.setattr(planner_mod, "shipped_checkpoint_dirs", lambda: [shipped, tmp_path / "root" / "checkpoints"])
-    monkeypatch.chdir(tmp_path)
-    resolve = planner_mod.resolve_checkpoint_path
-    assert resolve(None) == shipped / "pidimt_small_route_synth.pt"
-    assert resolve("pidimt_small_synth_stage2.pt") == shipped / "pidimt_small_synth_stage2.pt"
-    assert resolve("sub/pidimt_small_synth_stage2.pt") == Path("sub/pidimt_small_synth_stage2.pt")
-    assert resolve("unknown.pt") == Path("unknown.pt")
-    (tmp_path / "local.pt").write_bytes(b"x")
-    assert resolve("local.pt") == Path("local.pt")  # a file in the working directory wins
-    (shipped / "pidimt_small_route_synth.pt").unlink()
-    (shipped / "other.pt").write_bytes(b"x")
-    with pytest.raises(FileNotFoundError, match="several checkpoints"):
-        resolve(None)
-
-
-def test_shipped_planner_yamls_name_existing_checkpoints() -> None:
-    import yaml
-
-    from nuplan_pidimt.nuplan.planner import resolve_checkpoint_path
-
-    cfg_dir = Path(__file__).resolve().parents[1] / "config" / "planner"
-    for yml in sorted(cfg_dir.glob("*.yaml")):
-        for name, planner_cfg in yaml.safe_load(yml.read_text()).items():
-            if "checkpoint_path" in planner_cfg and planner_cfg.get("mode", "model") == "model":
-                assert resolve_checkpoint_path(planner_cfg["checkpoint_path"]).is_file(), (yml.name, name)
+    assert default.collision_guidance == CollisionGuidanceConfig(enabled=True)
+    assert default.speed_smoothing == SpeedSmoothingConfig(enabled=True)
+    assert default.carriageway is None and default.temperature == DEFAULT_TEMPERATURE == 0.0
+    cfg = PiDiMTPlannerConfig(collision_guidance={"margin_m": 0.5}, speed_smoothing={}, carriageway={"enabled": True})
+    assert cfg.collision_guidance == CollisionGuidanceConfig(enabled=True, margin_m=0.5) == cfg.collision_config()
+    assert cfg.speed_smoothing is None and cfg.carriageway == CarriagewayConfig(enabled=True)
+    assert PiDiMTPlannerConfig(collision_guidance=CollisionGuidanceConfig(enabled=False)).collision_guidance is None
+    moved = dataclasses.replace(cfg, seed=3)  # the typed values go through __post_init__ again unchanged
+    assert moved == PiDiMTPlannerConfig(seed=3, collision_guidance={"margin_m": 0.5}, speed_smoothing=None,
+                                        carriageway={"enabled": True})
 
 
 # --- hardening: values that are not real numbers, set-up problems up front, an unusable ego state -----------------
@@ -247,7 +264,7 @@ def test_setup_check_reports_checkpoint_and_device_problems(tmp_path, monkeypatc
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
     with pytest.raises(RuntimeError, match="cuda:7.*1 CUDA device"):
         check_planner_setup(checkpoint_path=good, device="cuda:7")
-    assert check_planner_setup(mode="refine_only", refine={"enabled": True}).mode == "refine_only"  # no model
+    assert check_planner_setup(mode="refine_only").mode is PlannerMode.REFINE_ONLY  # no model, nothing to load
 
 
 def _with_current_ego(inp, x: float, y: float, heading: float):

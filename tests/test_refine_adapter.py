@@ -30,6 +30,7 @@ from nuplan.planning.simulation.observation.observation_type import DetectionsTr
 from nuplan.planning.simulation.simulation_time_controller.simulation_iteration import SimulationIteration  # noqa: E402
 from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory  # noqa: E402
 
+from nuplan_pidimt.geometry import planar  # noqa: E402
 from nuplan_pidimt.nuplan import refine_adapter as ra  # noqa: E402
 from nuplan_pidimt.refine import AgentType, RefineConfig, StateIndex, refine  # noqa: E402
 from nuplan_pidimt.refine.config import MotionModelConfig, TrackerConfig  # noqa: E402
@@ -201,7 +202,7 @@ def test_devkit_refiner_returns_ego_frame_plan(town_api):
     class Init:  # the planner passes PlannerInitialization; only map_api is read
         map_api = api
 
-    refiner = ra.build_refiner({"enabled": True, "adapter": {"map_radius_m": 60.0}}, Init())
+    refiner = ra.build_refiner(RefineConfig(), Init(), adapter=ra.RefineAdapterConfig(map_radius_m=60.0))
     ego = ego_state(sp.x_m, sp.y_m, sp.heading_rad, 5.0)
     t = np.arange(1, 81) * DT
     learned = np.stack([5.0 * t, np.zeros(80), np.zeros(80)], axis=1)  # straight on at 5 m/s (ego frame)
@@ -211,8 +212,9 @@ def test_devkit_refiner_returns_ego_frame_plan(town_api):
     assert plan.shape == (80, 3) and np.all(np.isfinite(plan))
     assert 0.0 < plan[0, 0] < 1.0 and abs(plan[0, 1]) < 1.1  # first step ahead of the ego, within the offsets
     assert refiner.last_result is not None and len(refiner.last_result.scores) == 21
-    np.testing.assert_allclose(ra.global_to_ego(ra.ego_to_global(learned, (1.0, 2.0, 0.7)), (1.0, 2.0, 0.7)),
-                               learned, atol=1e-12)
+    pose = (1.0, 2.0, 0.7)  # the refiner's frame round trip: unwrapped out, atan2-wrapped back
+    back = planar.poses_to_local(planar.poses_to_global(learned, pose, wrap=None), pose, wrap=planar.wrap_angle_atan2)
+    np.testing.assert_allclose(back, learned, atol=1e-12)
 
 
 def test_drivable_area_includes_road_shoulders(town_api):

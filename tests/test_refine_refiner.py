@@ -139,21 +139,6 @@ def test_bad_inputs_name_the_problem():
         AgentsArray(np.zeros((2, 5)), np.ones((2, 2)), np.zeros(2), predictions=np.zeros((3, 10, 3)))
 
 
-def test_predictions_forecast_mode_uses_the_model_forecast():
-    # an agent predicted to cut into the ego lane; constant velocity says it stays in its lane
-    inputs = straight_road_scene(with_learned=True, ego_speed_mps=8.0)
-    t = np.arange(1, 81) * 0.1
-    pred = np.stack([20.0 + 0.0 * t, np.maximum(3.5 - 3.0 * t, 0.0), np.zeros(80)], axis=1)[None]
-    inputs.agents = AgentsArray(np.array([[20.0, 3.5, 0.0, 0.0, 0.0]]), np.array([[4.8, 2.0]]),
-                                np.array([AgentType.VEHICLE]), predictions=pred)
-    inputs.learned_trajectory = np.stack([8.0 * t, np.zeros(80), np.zeros(80)], axis=1)
-    cv = refine(inputs, RefineConfig())
-    pr = refine(inputs, RefineConfig(forecast="predictions"))
-    raw = int(np.flatnonzero(cv.proposal_kinds == ProposalKind.RAW_LEARNED)[0])
-    assert cv.metrics["no_at_fault_collision"][raw] == 1.0
-    assert pr.metrics["no_at_fault_collision"][raw] == 0.0
-
-
 def test_core_never_imports_the_devkit():
     import subprocess
     import sys

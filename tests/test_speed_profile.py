@@ -1,11 +1,12 @@
-"""Jerk-penalised re-timing of the ego plan (nuplan_pidimt.physics.speed_profile): hand-computed answers."""
+"""Jerk-penalised re-timing of the ego plan (nuplan_pidimt.postprocess.speed_profile): hand-computed answers."""
 from __future__ import annotations
 
 import pytest
 import torch
 
 from nuplan_pidimt.config import FeatureConfig, SpeedSmoothingConfig
-from nuplan_pidimt.physics.speed_profile import SpeedSmoother, jerk_response, smooth_arclength
+from nuplan_pidimt.postprocess.pipeline import PostProcessing
+from nuplan_pidimt.postprocess.speed_profile import SpeedSmoother, jerk_response, smooth_arclength
 from nuplan_pidimt.schema import EgoChannel
 
 FEAT = FeatureConfig(future_steps=80)
@@ -148,7 +149,7 @@ def test_sample_plans_keeps_the_eased_plan_only_where_the_collision_pass_finds_i
     from nuplan_pidimt.config import CollisionGuidanceConfig
     from nuplan_pidimt.inference import sample_plans
     from nuplan_pidimt.model.pidimt import current_state
-    from nuplan_pidimt.physics.collision import CollisionGuidance
+    from nuplan_pidimt.postprocess.collision import CollisionGuidance
     from test_collision_guidance import EGO_L, OFFSET, lone_ego, put_cone
 
     cfg = tiny_cfg(phnn=False)
@@ -164,9 +165,13 @@ def test_sample_plans_keeps_the_eased_plan_only_where_the_collision_pass_finds_i
     batch["ego_current"][:, EgoChannel.COS] = 1.0
     batch["ego_current"][:, EgoChannel.VX] = 10.0
     lone_ego(batch, speed_mps=10.0)
+
+    def ego_with(**stages: object) -> torch.Tensor:  # the ego plan with these post-processing stages
+        return sample_plans(model, batch, steps=2, post=PostProcessing(**stages)).ego
+
     smoother = SpeedSmoother(SpeedSmoothingConfig(enabled=True, accept_headway_s=0.0), TINY)
     off = sample_plans(model, batch, steps=2)
-    on = sample_plans(model, batch, steps=2, smoother=smoother)
+    on = sample_plans(model, batch, steps=2, post=PostProcessing(smoother=smoother))
     # the same as smoothing the unsmoothed output by hand (frame 0 = the current state)
     cur = current_state(batch, cfg)[:, 0]  # [B, 4]
     ego = torch.cat([cur[:, None], torch.cat([off.ego[..., 0:2], torch.cos(off.ego[..., 2:3]),
@@ -177,37 +182,35 @@ def test_sample_plans_keeps_the_eased_plan_only_where_the_collision_pass_finds_i
     assert float((on.ego[..., 0] - off.ego[..., 0]).min()) >= -1e-5  # never slower than the plan
     assert torch.equal(on.trajectories[:, 1:], off.trajectories[:, 1:])  # neighbours untouched
     disabled = SpeedSmoother(SpeedSmoothingConfig(enabled=False), TINY)
-    assert torch.equal(sample_plans(model, batch, steps=2, smoother=disabled).ego, off.ego)
+    assert torch.equal(ego_with(smoother=disabled), off.ego)
     # the collision pass runs after it: a cone just beyond the plan's own stop is still respected
     put_cone(batch, 12.0)
     g = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0, max_accel_mps2=None), TINY)
-    both = sample_plans(model, batch, steps=2, collision=g, smoother=smoother)
+    both = sample_plans(model, batch, steps=2, post=PostProcessing(collision=g, smoother=smoother))
     front = OFFSET + EGO_L / 2
     assert float(on.ego[..., 0].max()) > 12.0 - 0.25 - front + 0.01  # smoothed alone it would reach the cone
     assert float(both.ego[..., 0].max()) <= 12.0 - 0.25 - front + 1e-4
     # in the solver the constraint already made the network's path end before the cone, and the eased plan
     # never passes the path's end: it is clear and kept (braking eased)
-    only = sample_plans(model, batch, steps=2, collision=g)
+    only = sample_plans(model, batch, steps=2, post=PostProcessing(collision=g))
     assert float((both.ego[:, :5, 0] - only.ego[:, :5, 0]).min()) > 0.005
     # constraint only after the PHNN: the eased plan runs into the cone, so the un-eased plan's pass is used
     after = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0, max_accel_mps2=None,
                                                       in_solver=False), TINY)
-    assert torch.equal(sample_plans(model, batch, steps=2, collision=after, smoother=smoother).ego,
-                       sample_plans(model, batch, steps=2, collision=after).ego)
+    assert torch.equal(ego_with(collision=after, smoother=smoother), ego_with(collision=after))
     # with no final pass (after_phnn=false) the eased plan is still checked: in the way -> the plan as sampled
     nowhere = CollisionGuidance(CollisionGuidanceConfig(enabled=True, margin_m=0.0, max_accel_mps2=None,
                                                         in_solver=False, after_phnn=False), TINY)
-    assert torch.equal(sample_plans(model, batch, steps=2, collision=nowhere, smoother=smoother).ego, off.ego)
+    assert torch.equal(ego_with(collision=nowhere, smoother=smoother), off.ego)
     put_cone(batch, 40.0)  # out of reach: the eased plan is kept as it is
-    assert torch.allclose(sample_plans(model, batch, steps=2, collision=nowhere, smoother=smoother).ego, on.ego)
-    kept = sample_plans(model, batch, steps=2, collision=after, smoother=smoother)
+    assert torch.allclose(ego_with(collision=nowhere, smoother=smoother), on.ego)
+    kept = sample_plans(model, batch, steps=2, post=PostProcessing(collision=after, smoother=smoother))
     assert torch.allclose(kept.ego, on.ego)
     # every sample kept its eased plan, so the un-eased plan's pass was skipped: no delay, but one is reported
     assert kept.collision_delay is not None and float(kept.collision_delay.abs().max()) == 0.0
     # ... unless it must also keep 3 s of headway at 10 m/s (30 m more clearance): then the un-eased plan
     strict = SpeedSmoother(SpeedSmoothingConfig(enabled=True, accept_headway_s=3.0), TINY)  # the default is 1 s
-    assert torch.equal(sample_plans(model, batch, steps=2, collision=after, smoother=strict).ego,
-                       sample_plans(model, batch, steps=2, collision=after).ego)
+    assert torch.equal(ego_with(collision=after, smoother=strict), ego_with(collision=after))
 
 
 def test_onset_jerk_bound_is_met_and_leaves_feasible_plans_alone() -> None:

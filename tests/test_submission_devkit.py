@@ -206,7 +206,7 @@ def test_bad_checkpoint_server_exits_with_the_reason(tmp_path, checkpoint):
     if checkpoint == "missing":
         path = tmp_path / "no_such_checkpoint.pt"
     else:
-        from nuplan_pidimt.nuplan.planner import resolve_checkpoint_path
+        from nuplan_pidimt.checkpoint import resolve_checkpoint_path
 
         path = tmp_path / "truncated.pt"
         path.write_bytes(resolve_checkpoint_path(None).read_bytes()[:4096])

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -136,7 +137,122 @@ def _ahead(db, i, max_lon, max_lat=1.8, categories=("vehicle", "bicycle")):
     return out
 
 
+@dataclass
+class _Tagged:
+    """One tag of a written log and what its check reads: the ego's heading change over the next 8 s [rad], the
+    dense track arrays and the ego box centres."""
+
+    m: object
+    db: object
+    tag: object
+    hz: int
+    turn: float
+    present: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+    cen: np.ndarray
+
+    @property
+    def i(self) -> int:
+        return self.tag.frame
+
+    @property
+    def e(self):
+        return self.db.ego
+
+    def vehicles_within_20_m(self) -> int:
+        d2 = (self.x[:, self.i] - self.cen[self.i, 0]) ** 2 + (self.y[:, self.i] - self.cen[self.i, 1]) ** 2
+        return int(np.sum(self.present[:, self.i] & (d2 < 400.0)))
+
+
+def _left_turn(c: _Tagged) -> None:
+    assert c.turn > 0.6
+
+
+def _right_turn(c: _Tagged) -> None:
+    assert c.turn < -0.6
+
+
+def _straight_at_light(c: _Tagged) -> None:
+    assert abs(c.turn) < 0.5 and c.db.lights
+
+
+def _high_speed(c: _Tagged) -> None:
+    assert c.e.vx_mps[c.i] > 9.0
+
+
+def _low_speed(c: _Tagged) -> None:
+    assert 0.3 < c.e.vx_mps[c.i] < 1.2
+
+
+def _high_lateral_acceleration(c: _Tagged) -> None:
+    assert abs(c.e.ay_mps2[c.i]) >= 1.5
+
+
+def _stationary_in_traffic(c: _Tagged) -> None:
+    assert c.e.vx_mps[c.i] < 0.1
+    assert c.vehicles_within_20_m() >= 3
+
+
+def _near_multiple_vehicles(c: _Tagged) -> None:
+    assert c.e.vx_mps[c.i] > 3.0 and c.vehicles_within_20_m() >= 3
+
+
+def _behind_lead(c: _Tagged) -> None:
+    leads = _ahead(c.db, c.i, 40.0)
+    assert leads
+    if c.tag.type == "behind_long_vehicle":
+        assert any(c.db.tracks[j].length_m >= 8.0 for j, _, _ in leads)
+    assert c.tag.agent_track in [j for j, _, _ in leads]
+
+
+def _stopping_with_lead(c: _Tagged) -> None:
+    later = c.e.vx_mps[c.i:c.i + 6 * c.hz]
+    assert later.min() < 0.3 and c.e.ax_mps2[c.i] < -0.5
+    j_stop = c.i + int(np.argmax(later < 0.3))
+    assert _ahead(c.db, j_stop, 25.0)
+
+
+def _waiting_for_pedestrian(c: _Tagged) -> None:
+    assert c.e.vx_mps[c.i] < 0.5
+    assert _ahead(c.db, c.i, 20.0, 6.0, categories=("pedestrian",))
+
+
+def _in_car_park(c: _Tagged) -> None:
+    assert c.e.vx_mps[c.i] > 0.5
+    assert any(cp.polygon.contains(Point(c.e.x_m[c.i], c.e.y_m[c.i])) for cp in c.m.carpark_areas.values())
+
+
+def _changing_lane(c: _Tagged) -> None:
+    # the ego ends up about one lane width to the side of where it would have been
+    e, i = c.e, c.i
+    j = min(i + 5 * c.hz, c.db.num_frames - 1)
+    dx, dy = e.x_m[j] - e.x_m[i], e.y_m[j] - e.y_m[i]
+    lat = -dx * math.sin(e.yaw_rad[i]) + dy * math.cos(e.yaw_rad[i])
+    assert 2.0 < abs(lat) < 5.5
+
+
+# what the situation at a tag of each type must show
+_TAG_CHECKS = {
+    "starting_left_turn": _left_turn,
+    "starting_right_turn": _right_turn,
+    "starting_straight_traffic_light_intersection_traversal": _straight_at_light,
+    "high_magnitude_speed": _high_speed,
+    "low_magnitude_speed": _low_speed,
+    "high_lateral_acceleration": _high_lateral_acceleration,
+    "stationary_in_traffic": _stationary_in_traffic,
+    "near_multiple_vehicles": _near_multiple_vehicles,
+    "following_lane_with_lead": _behind_lead,
+    "behind_long_vehicle": _behind_lead,
+    "stopping_with_lead": _stopping_with_lead,
+    "waiting_for_pedestrian_to_cross": _waiting_for_pedestrian,
+    "traversing_pickup_dropoff": _in_car_park,
+    "changing_lane": _changing_lane,
+}
+
+
 def test_tags_consistent_with_the_situation(logs):
+    assert set(_TAG_CHECKS) == set(CHALLENGE_TYPES)
     hz = int(round(1 / DT))
     seen = set()
     for m, _, _, _, db in logs:
@@ -149,48 +265,7 @@ def test_tags_consistent_with_the_situation(logs):
             seen.add(ty)
             assert ty in CHALLENGE_TYPES and valid[i]
             turn = (e.yaw_rad[min(i + 8 * hz, db.num_frames - 1)] - e.yaw_rad[i] + np.pi) % (2 * np.pi) - np.pi
-            if ty == "starting_left_turn":
-                assert turn > 0.6
-            elif ty == "starting_right_turn":
-                assert turn < -0.6
-            elif ty == "starting_straight_traffic_light_intersection_traversal":
-                assert abs(turn) < 0.5 and db.lights
-            elif ty == "high_magnitude_speed":
-                assert e.vx_mps[i] > 9.0
-            elif ty == "low_magnitude_speed":
-                assert 0.3 < e.vx_mps[i] < 1.2
-            elif ty == "high_lateral_acceleration":
-                assert abs(e.ay_mps2[i]) >= 1.5
-            elif ty == "stationary_in_traffic":
-                assert e.vx_mps[i] < 0.1
-                d2 = (x[:, i] - cen[i, 0]) ** 2 + (y[:, i] - cen[i, 1]) ** 2
-                assert np.sum(present[:, i] & (d2 < 400.0)) >= 3
-            elif ty == "near_multiple_vehicles":
-                d2 = (x[:, i] - cen[i, 0]) ** 2 + (y[:, i] - cen[i, 1]) ** 2
-                assert e.vx_mps[i] > 3.0 and np.sum(present[:, i] & (d2 < 400.0)) >= 3
-            elif ty in ("following_lane_with_lead", "behind_long_vehicle"):
-                leads = _ahead(db, i, 40.0)
-                assert leads
-                if ty == "behind_long_vehicle":
-                    assert any(db.tracks[j].length_m >= 8.0 for j, _, _ in leads)
-                assert tag.agent_track in [j for j, _, _ in leads]
-            elif ty == "stopping_with_lead":
-                later = e.vx_mps[i:i + 6 * hz]
-                assert later.min() < 0.3 and e.ax_mps2[i] < -0.5
-                j_stop = i + int(np.argmax(later < 0.3))
-                assert _ahead(db, j_stop, 25.0)
-            elif ty == "waiting_for_pedestrian_to_cross":
-                assert e.vx_mps[i] < 0.5
-                assert _ahead(db, i, 20.0, 6.0, categories=("pedestrian",))
-            elif ty == "traversing_pickup_dropoff":
-                assert e.vx_mps[i] > 0.5
-                assert any(cp.polygon.contains(Point(e.x_m[i], e.y_m[i])) for cp in m.carpark_areas.values())
-            elif ty == "changing_lane":
-                # the ego ends up about one lane width to the side of where it would have been
-                j = min(i + 5 * hz, db.num_frames - 1)
-                dx, dy = e.x_m[j] - e.x_m[i], e.y_m[j] - e.y_m[i]
-                lat = -dx * math.sin(e.yaw_rad[i]) + dy * math.cos(e.yaw_rad[i])
-                assert 2.0 < abs(lat) < 5.5
+            _TAG_CHECKS[ty](_Tagged(m, db, tag, hz, turn, present, x, y, cen))
     assert len(seen) >= 6, seen
 
 

@@ -178,12 +178,12 @@ def _expert_states(path: np.ndarray, speed_limit_mps: float, dt_s: float = 0.05)
     from nuplan.common.actor_state.state_representation import StateSE2, StateVector2D, TimePoint
     from nuplan.common.actor_state.vehicle_parameters import get_pacifica_parameters
 
-    from nuplan_pidimt.synth.maps import geometry as geo
+    from nuplan_pidimt.geometry import planar
 
     vehicle = get_pacifica_parameters()
-    path = geo.resample(path, 0.5)
-    s = geo.arc_lengths(path)
-    h = np.unwrap(geo.vertex_headings(path))
+    path = planar.resample_by_step(path, 0.5)
+    s = planar.arc_lengths(path)
+    h = np.unwrap(planar.vertex_headings(path))
     kappa = np.gradient(h, s)
     kappa = np.convolve(kappa, np.ones(9) / 9, mode="same")
     v = np.minimum(speed_limit_mps, np.sqrt(2.0 / np.maximum(np.abs(kappa), 1e-4)))

@@ -8,6 +8,7 @@ import pytest
 from shapely.geometry import Point
 from shapely.strtree import STRtree
 
+from nuplan_pidimt.geometry import planar
 from nuplan_pidimt.synth import map_model as mm
 from nuplan_pidimt.synth.maps import geometry as geo
 from nuplan_pidimt.synth.maps.families import TownConfig, build_town
@@ -53,8 +54,10 @@ def test_connectors_meet_their_lanes_end_to_end(town):
         b = town.lanes[c.entry_lane_fid]
         assert np.linalg.norm(c.baseline[0] - a.baseline[-1]) < 0.01
         assert np.linalg.norm(c.baseline[-1] - b.baseline[0]) < 0.01
-        assert abs(geo.wrap_angle(geo.start_heading(c.baseline) - geo.end_heading(a.baseline))) < math.radians(1.0)
-        assert abs(geo.wrap_angle(geo.end_heading(c.baseline) - geo.start_heading(b.baseline))) < math.radians(1.0)
+        turn = planar.wrap_angle_float(geo.start_heading(c.baseline) - geo.end_heading(a.baseline))
+        assert abs(turn) < math.radians(1.0)
+        turn = planar.wrap_angle_float(geo.end_heading(c.baseline) - geo.start_heading(b.baseline))
+        assert abs(turn) < math.radians(1.0)
         # Boundaries start/end on the lanes' boundary ends.
         assert np.linalg.norm(c.left_boundary[0] - a.left_boundary[-1]) < 0.01
         assert np.linalg.norm(c.right_boundary[-1] - b.right_boundary[0]) < 0.01
@@ -72,7 +75,7 @@ def test_boundaries_consistent_and_shared(town):
             assert np.array_equal(town.boundaries[ln.right_boundary_fid].points, ln.right_boundary)
             # The baseline runs half a lane width from each boundary, and the left boundary is on its left.
             mid = len(ln.baseline) // 2
-            p, h = ln.baseline[mid], geo.vertex_headings(ln.baseline)[mid]
+            p, h = ln.baseline[mid], planar.vertex_headings(ln.baseline)[mid]
             d_left = town.boundaries[ln.left_boundary_fid].linestring.distance(Point(p))
             d_right = town.boundaries[ln.right_boundary_fid].linestring.distance(Point(p))
             assert d_left == pytest.approx(ln.width_m / 2, abs=0.02)
@@ -129,7 +132,7 @@ def test_lane_graph_has_no_dead_ends_and_long_routes(town):
         route = town.random_route(start, 400.0, rng, allowed_turns=(mm.TURN_STRAIGHT, mm.TURN_LEFT, mm.TURN_RIGHT))
         assert town.is_connected_route(route)
         path = town.path_for_route(route)
-        assert geo.polyline_length_m(path) >= 400.0
+        assert planar.polyline_length_m(path) >= 400.0
         steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
         assert steps.max() < 1.5 and steps.min() > 0.0  # continuous, no repeated points
         rbs = town.roadblock_ids_for_route(route)
@@ -226,7 +229,7 @@ def test_spawn_points_on_their_lanes(town):
     for sp in town.spawn_points[::7]:
         lane = town.lanes[sp.lane_fid]
         assert lane.polygon.contains(Point(sp.x_m, sp.y_m))
-        p, h = geo.point_at_s(lane.baseline, sp.s_m)
+        p, h = planar.point_at_arc_length(lane.baseline, sp.s_m)
         assert np.allclose(p, [sp.x_m, sp.y_m]) and h == pytest.approx(sp.heading_rad)
 
 
@@ -256,7 +259,7 @@ def test_geometry_helpers_hand_computed():
     assert np.allclose(pts[0], [0, 0]) and np.allclose(pts[-1], [10, 10])
     r = np.linalg.norm(pts - np.array([0.0, 10.0]), axis=1)
     assert np.all(np.abs(r - 10.0) < 0.3)
-    assert geo.polyline_length_m(np.array([[0, 0], [3, 4], [3, 10]])) == pytest.approx(11.0)
+    assert planar.polyline_length_m(np.array([[0, 0], [3, 4], [3, 10]])) == pytest.approx(11.0)
     off = geo.offset(np.array([[0.0, 0.0], [1.0, 0.0], [2.0, 0.0]]), 1.5)
     assert np.allclose(off[:, 1], 1.5)
     assert geo.min_radius_m(np.array([[1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]])) == pytest.approx(1.0)
@@ -267,7 +270,7 @@ def test_traffic_handedness(town):
     aisle lies on the kerb side of its road; the kerb turn is the tighter one."""
     sign = -1.0 if town.drive_on_left else 1.0
     for c in town.lane_connectors.values():
-        turned = float(np.sum(np.diff(np.unwrap(geo.vertex_headings(c.baseline)))))
+        turned = float(np.sum(np.diff(np.unwrap(planar.vertex_headings(c.baseline)))))
         if c.turn_type == mm.TURN_UTURN:
             assert sign * turned == pytest.approx(math.pi, abs=0.1)
         elif c.turn_type == mm.TURN_LEFT and town.intersections[c.intersection_fid].kind != "carpark_access":

@@ -1,6 +1,6 @@
 """Training objective of Pi-DiMT: continuous-time VP-SDE denoising loss (+ PHNN losses when enabled).
 
-Per batch (paper Sec. IV-C; Diffusion Planner's layout, REFERENCE.md Sec. 1):
+Per batch (paper Sec. IV-C; the layout of Diffusion Planner, Zheng et al., ICLR 2025):
 
 1. target state ``x0`` [B, N, 1 + T, 4] (normalised x, y, cos, sin): frame 0 = the exact current state
    (:func:`nuplan_pidimt.model.pidimt.current_state`), frames 1..T = ``agents_future`` (heading -> cos, sin);

@@ -17,7 +17,7 @@ Frame: the ego rear axle at the current step (x forward, y left). Steps of :func
 4. **Static objects.** The ``S`` nearest within ``agent_radius_m``.
 5. **Lanes.** Lanes and lane connectors whose centreline passes within ``map_radius_m`` (segment distance),
    nearest first; centreline and both boundaries are resampled to ``lane_points`` points by arc length
-   (:func:`~nuplan_pidimt.features.geometry.resample_polyline`); ``dx, dy`` is the vector to the next point (the
+   (:func:`~nuplan_pidimt.geometry.planar.resample_by_count`); ``dx, dy`` is the vector to the next point (the
    last point repeats the last segment's vector); boundaries are stored as offsets from the centre point of the
    same index; traffic light one-hot from the connector's status (lanes and connectors without data: unknown).
 6. **Route lanes.** Of all lanes within the radius, those whose roadblock is on the (corrected) route, nearest
@@ -36,10 +36,11 @@ import numpy as np
 import torch
 
 from nuplan_pidimt.config import FeatureConfig
-from nuplan_pidimt.features.geometry import match_timestamps, points_to_local, poses_to_local, \
-    vectors_to_global, vectors_to_local
+from nuplan_pidimt.features.geometry import match_timestamps
 from nuplan_pidimt.features.raw import AgentKind, MapLane, ObjectFrame, RawFuture, RawScene, TrafficLight
 from nuplan_pidimt.features.route_frame import RouteFrame, RouteFrameConfig, features_to_route, targets_to_route
+from nuplan_pidimt.geometry.planar import arc_lengths, points_at_arc_lengths, points_to_local, polyline_length_m, \
+    poses_to_local, vectors_to_global, vectors_to_local
 from nuplan_pidimt.schema import AGENT_DIM, EGO_DIM, FUTURE_DIM, LANE_DIM, STATIC_DIM, AgentChannel, \
     EgoChannel, LaneChannel, StaticChannel
 
@@ -277,12 +278,12 @@ def split_polyline(points: np.ndarray, pieces: int) -> List[np.ndarray]:
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
     if pieces <= 1 or pts.shape[0] < 2:
         return [pts]
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    s = arc_lengths(pts)
     cuts = np.linspace(0.0, s[-1], pieces + 1)
     out = []
     for a, b in zip(cuts[:-1], cuts[1:]):
         inner = (s > a) & (s < b)
-        ends = np.stack([np.interp([a, b], s, pts[:, 0]), np.interp([a, b], s, pts[:, 1])], axis=-1)
+        ends = points_at_arc_lengths(pts, s, [a, b])
         out.append(np.concatenate([ends[:1], pts[inner], ends[1:]]))
     return out
 
@@ -295,7 +296,7 @@ def lane_pieces(lane: MapLane, segment_m: Optional[float]) -> List[MapLane]:
     cached = lane._pieces.get(segment_m)  # the planner keeps MapLanes across steps: cut (and resample) once
     if cached is not None:
         return cached
-    length = float(np.sum(np.linalg.norm(np.diff(lane.centerline, axis=0), axis=1)))
+    length = polyline_length_m(lane.centerline)
     n = int(np.ceil(length / segment_m - 1e-9))
     out = [lane]
     if n > 1:
@@ -433,13 +434,19 @@ def build_targets(raw: RawScene, future: RawFuture, cfg: FeatureConfig,
     return _to_tensors(arrays)
 
 
-def collate(samples: Sequence[Mapping[str, torch.Tensor]]) -> Features:
-    """Stack per-sample feature dicts (same keys) into a batch with a leading B dim."""
+def collate(samples: Sequence[Mapping[str, torch.Tensor]], same_keys: bool = True) -> Features:
+    """Stack per-sample feature dicts into a batch with a leading B dim, keys (and their order) those of sample 0.
+
+    :param same_keys: every sample must have exactly sample 0's keys in the same order; False: the others must
+        hold sample 0's keys and may have more, which are left out (the training loader's rule).
+    :raises ValueError: on no samples or a sample whose keys do not fit.
+    """
     if not samples:
         raise ValueError("collate got no samples")
     keys = list(samples[0].keys())
     for i, s in enumerate(samples):
-        if list(s.keys()) != keys:
+        fits = list(s.keys()) == keys if same_keys else all(k in s for k in keys)
+        if not fits:
             raise ValueError(f"collate: sample {i} has keys {sorted(s)}, sample 0 has {sorted(keys)}")
     return {k: torch.stack([s[k] for s in samples], dim=0) for k in keys}
 

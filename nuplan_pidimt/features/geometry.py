@@ -1,85 +1,10 @@
-"""Plain numpy geometry for the feature builder: frame transforms, angle wrapping, arc-length resampling.
+"""Geometry specific to the feature builder: point-to-polyline distance and timestamp matching.
 
-Conventions: a pose is ``(x [m], y [m], heading [rad])``; the *local* frame of a pose has its origin at the pose
-and x along its heading (nuPlan's rear-axle frame when the pose is the ego's rear axle).
+Angles, frame transforms and polyline resampling are in :mod:`nuplan_pidimt.geometry.planar`.
 """
 from __future__ import annotations
 
-from typing import Tuple
-
 import numpy as np
-
-
-def wrap_angle(angle: np.ndarray) -> np.ndarray:
-    """Wrap angles [rad] to [-pi, pi)."""
-    return (np.asarray(angle, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi
-
-
-def rotation(heading: float) -> np.ndarray:
-    """2x2 rotation matrix of ``heading`` [rad] (columns = the frame's x and y axes in the parent frame)."""
-    c, s = np.cos(heading), np.sin(heading)
-    return np.array([[c, -s], [s, c]], dtype=np.float64)
-
-
-def points_to_local(points: np.ndarray, origin: Tuple[float, float, float]) -> np.ndarray:
-    """Global points [..., 2] -> the local frame of ``origin`` = (x, y, heading)."""
-    pts = np.asarray(points, dtype=np.float64)
-    d = pts - np.array(origin[:2], dtype=np.float64)
-    c, s = np.cos(origin[2]), np.sin(origin[2])
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
-
-
-def vectors_to_local(vectors: np.ndarray, heading: float) -> np.ndarray:
-    """Free vectors [..., 2] (velocities, offsets) rotated into a frame of the given heading [rad]."""
-    v = np.asarray(vectors, dtype=np.float64)
-    c, s = np.cos(heading), np.sin(heading)
-    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
-
-
-def vectors_to_global(vectors: np.ndarray, heading: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`vectors_to_local`; ``heading`` broadcasts against ``vectors[..., 0]``."""
-    v = np.asarray(vectors, dtype=np.float64)
-    c, s = np.cos(heading), np.sin(heading)
-    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], axis=-1)
-
-
-def poses_to_local(poses: np.ndarray, origin: Tuple[float, float, float]) -> np.ndarray:
-    """Global poses [..., 3] -> local poses in the frame of ``origin`` (heading wrapped to [-pi, pi))."""
-    p = np.asarray(poses, dtype=np.float64)
-    xy = points_to_local(p[..., :2], origin)
-    return np.concatenate([xy, wrap_angle(p[..., 2:3] - origin[2])], axis=-1)
-
-
-def poses_to_global(poses: np.ndarray, origin: Tuple[float, float, float]) -> np.ndarray:
-    """Local poses [..., 3] in the frame of ``origin`` -> global poses (heading wrapped)."""
-    p = np.asarray(poses, dtype=np.float64)
-    c, s = np.cos(origin[2]), np.sin(origin[2])
-    x = origin[0] + c * p[..., 0] - s * p[..., 1]
-    y = origin[1] + s * p[..., 0] + c * p[..., 1]
-    return np.stack([x, y, wrap_angle(p[..., 2] + origin[2])], axis=-1)
-
-
-def resample_polyline(points: np.ndarray, num_points: int) -> np.ndarray:
-    """Resample a polyline [n, 2] to ``num_points`` points equally spaced in arc length (ends kept).
-
-    Consecutive duplicate points are ignored; a polyline of zero length (or one point) gives ``num_points``
-    copies of its first point.
-
-    :raises ValueError: on an empty polyline or ``num_points < 2``.
-    """
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    if pts.shape[0] == 0:
-        raise ValueError("resample_polyline got an empty polyline")
-    if num_points < 2:
-        raise ValueError(f"resample_polyline needs num_points >= 2, got {num_points}")
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    keep = np.concatenate([[True], seg > 1e-9])
-    pts, seg = pts[keep], seg[seg > 1e-9]
-    if pts.shape[0] == 1:
-        return np.repeat(pts, num_points, axis=0)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    s_new = np.linspace(0.0, s[-1], num_points)
-    return np.stack([np.interp(s_new, s, pts[:, 0]), np.interp(s_new, s, pts[:, 1])], axis=-1)
 
 
 def point_polyline_distance(points_xy: np.ndarray, polyline: np.ndarray) -> float:

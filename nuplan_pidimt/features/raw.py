@@ -14,6 +14,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from nuplan_pidimt.geometry.planar import resample_by_count
+
 
 class AgentKind(enum.IntEnum):
     """Dynamic agents, in the order of the one-hot of :class:`~nuplan_pidimt.schema.AgentChannel`."""
@@ -141,11 +143,9 @@ class MapLane:
         resampling commutes with the rigid transform to the ego frame, so it is done once per lane)."""
         out = self._resampled.get(num_points)
         if out is None:
-            from nuplan_pidimt.features.geometry import resample_polyline
-
-            out = np.stack([resample_polyline(self.centerline, num_points),
-                            resample_polyline(self.left_boundary, num_points),
-                            resample_polyline(self.right_boundary, num_points)])
+            out = np.stack([resample_by_count(self.centerline, num_points),
+                            resample_by_count(self.left_boundary, num_points),
+                            resample_by_count(self.right_boundary, num_points)])
             self._resampled[num_points] = out
         return out
 

@@ -1,4 +1,4 @@
-"""Devkit-free route correction over a plain roadblock graph (PDM-Closed style, see REFERENCE.md §2).
+"""Devkit-free route correction over a plain roadblock graph (PDM-Closed style: tuplan_garage, Dauner et al.).
 
 A nuPlan route is a list of roadblock / roadblock-connector ids (``scene.roadblock_ids``). Logged routes have
 three known defects that break route lanes and centerlines:

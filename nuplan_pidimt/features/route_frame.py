@@ -30,8 +30,9 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from nuplan_pidimt.features.geometry import points_to_local, vectors_to_local, wrap_angle
 from nuplan_pidimt.features.raw import MapLane, RawScene
+from nuplan_pidimt.geometry.planar import arc_lengths, distinct_mask, points_to_local, polyline_length_m, \
+    resample_by_step, segment_headings, vectors_to_local, wrap_angle
 from nuplan_pidimt.schema import AgentChannel, LaneChannel, StaticChannel
 
 _JOIN_M = 1.5  # [m] a lane continues another when its first point lies this close to the other's last point
@@ -55,16 +56,9 @@ class RouteFrameConfig:
                 raise ValueError(f"RouteFrameConfig.{name} must be a finite number > 0, got {v}")
 
 
-def _headings(xy: np.ndarray) -> np.ndarray:
-    d = np.diff(xy, axis=0)
-    h = np.arctan2(d[:, 1], d[:, 0])
-    return np.concatenate([h, h[-1:]])
-
-
 def _clean(xy: np.ndarray) -> np.ndarray:
     xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6])
-    return xy[keep]
+    return xy[distinct_mask(xy, 1e-6)]
 
 
 def _lane_cost(pts: np.ndarray, pose: Tuple[float, float, float]) -> Tuple[float, float]:
@@ -86,7 +80,7 @@ def _joins(prev_xy: np.ndarray, next_xy: np.ndarray) -> Optional[float]:
     gap = float(np.linalg.norm(next_xy[0] - prev_xy[-1]))
     if gap > _JOIN_M:
         return None
-    turn = abs(float(wrap_angle(_headings(next_xy)[0] - _headings(prev_xy)[-1])))
+    turn = abs(float(wrap_angle(segment_headings(next_xy)[0] - segment_headings(prev_xy)[-1])))
     return gap if turn < _JOIN_HEADING_RAD else None
 
 
@@ -113,7 +107,7 @@ def _forward_chain(start: MapLane, lanes: Sequence[MapLane], lines: Dict[int, np
         idx, lane = best[0], best[2]
         used.add(lane.lane_id)
         cur = lines[id(lane)]
-        total += float(np.sum(np.linalg.norm(np.diff(cur, axis=0), axis=1)))
+        total += polyline_length_m(cur)
         parts.append(cur)
     return parts, idx
 
@@ -134,14 +128,14 @@ def _backward_chain(first: np.ndarray, lanes: Sequence[MapLane], lines: Dict[int
             gap = _joins(xy, cur)
             if gap is None:
                 continue
-            turn = abs(float(wrap_angle(_headings(cur)[0] - _headings(xy)[-1])))
+            turn = abs(float(wrap_angle(segment_headings(cur)[0] - segment_headings(xy)[-1])))
             if best is None or turn < best[0]:
                 best = (turn, lane, xy)
         if best is None:
             break
         used.add(best[1].lane_id)
         cur = best[2]
-        total += float(np.sum(np.linalg.norm(np.diff(cur, axis=0), axis=1)))
+        total += polyline_length_m(cur)
         parts.insert(0, cur)
     return parts
 
@@ -184,9 +178,9 @@ def reference_line(raw: RawScene, cfg: RouteFrameConfig = RouteFrameConfig()) ->
     if xy.shape[0] < 2:
         xy = np.stack([xy[0], xy[0] + heading_vec])
     # 4. straight extensions: behind the ego's projection by back_m, ahead by forward_m
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    s = arc_lengths(xy)
     s_ego = float(_project(xy, s, here[None])[0][0])
-    headings = _headings(xy)
+    headings = segment_headings(xy)
     h0, h1 = headings[0], headings[-1]
     behind = s_ego - cfg.back_m
     ahead = s_ego + cfg.forward_m - s[-1]
@@ -194,14 +188,7 @@ def reference_line(raw: RawScene, cfg: RouteFrameConfig = RouteFrameConfig()) ->
         xy = np.vstack([xy[0] + behind * np.array([np.cos(h0), np.sin(h0)]), xy])
     if ahead > 0:
         xy = np.vstack([xy, xy[-1] + ahead * np.array([np.cos(h1), np.sin(h1)])])
-    return _resample(xy, cfg.step_m)
-
-
-def _resample(xy: np.ndarray, step_m: float) -> np.ndarray:
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-    n = max(int(np.ceil(s[-1] / step_m)), 1)
-    q = np.linspace(0.0, s[-1], n + 1)
-    return np.stack([np.interp(q, s, xy[:, 0]), np.interp(q, s, xy[:, 1])], axis=-1)
+    return resample_by_step(xy, cfg.step_m)  # the ends are the line's own (its points are distinct)
 
 
 _COARSE = 10  # vertices per coarse vertex of the nearest-vertex search
@@ -257,7 +244,7 @@ class RouteFrame:
         xy = _clean(line_local)
         if xy.shape[0] < 2:
             raise ValueError(f"RouteFrame needs a line of >= 2 distinct points, got {xy.shape[0]}")
-        s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+        s = arc_lengths(xy)
         s_ego = _project(xy, s, np.zeros((1, 2)))[0][0]
         self.xy = xy
         self.s = s - s_ego

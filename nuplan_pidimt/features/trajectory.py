@@ -11,7 +11,7 @@ from typing import Optional, Tuple
 
 import numpy as np
 
-from nuplan_pidimt.features.geometry import poses_to_global, poses_to_local, vectors_to_local, wrap_angle
+from nuplan_pidimt.geometry.planar import poses_to_global, poses_to_local, vectors_to_local, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -73,16 +73,9 @@ def plan_dynamics(current_pose: Tuple[float, float, float], plan_local: np.ndarr
         heading = np.unwrap(poses[:, 2])
         yaw_rate = _moving_average(np.gradient(heading, dt_s), smoothing_window)
         yaw_acc = _moving_average(np.gradient(yaw_rate, dt_s), smoothing_window)
-    vel = vectors_to_local_each(v_g, poses[:, 2])
-    acc = vectors_to_local_each(a_g, poses[:, 2])
+    vel = vectors_to_local(v_g, poses[:, 2])  # each vector into its own pose's frame
+    acc = vectors_to_local(a_g, poses[:, 2])
     return PlanDynamics(poses=poses, velocities=vel, accelerations=acc, yaw_rates=yaw_rate, yaw_accelerations=yaw_acc)
-
-
-def vectors_to_local_each(vectors: np.ndarray, headings: np.ndarray) -> np.ndarray:
-    """Rotate each vector [n, 2] into the frame of its own heading [n]."""
-    c, s = np.cos(headings), np.sin(headings)
-    v = np.asarray(vectors, dtype=np.float64)
-    return np.stack([c * v[:, 0] + s * v[:, 1], -s * v[:, 0] + c * v[:, 1]], axis=-1)
 
 
 def _path_poses(path_xy: np.ndarray, s_query: np.ndarray) -> np.ndarray:

@@ -53,7 +53,7 @@ DEVKIT_MISSING = (
     "Install it (v1.2.2, with its run-time dependencies) with\n"
     "    pip install 'nuplan_pidimt[nuplan]'   and   pip install --no-deps git+https://github.com/motional/"
     "nuplan-devkit@v1.2.2\n"
-    "or from a local checkout: pip install --no-deps -e /path/to/nuplan-devkit (see DEVELOPERS.md)."
+    "or from a local checkout: pip install --no-deps -e /path/to/nuplan-devkit (see the README's Install section)."
 )
 DEFAULT_SYNTH_SEED = 0
 DEFAULT_SPLIT = "val"

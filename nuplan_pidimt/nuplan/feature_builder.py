@@ -5,7 +5,8 @@ Two entry points feed the one feature function :func:`nuplan_pidimt.features.bui
 * :func:`raw_scene_from_simulation` - from a simulation's ``PlannerInput`` (its history buffer, traffic lights);
 * :func:`raw_scene_from_scenario` - from a scenario at an iteration (training cache), built as the *same* ego
   state / observation lists the devkit's ``SimulationHistoryBuffer`` holds, so both paths meet in
-  :func:`raw_scene_from_history` and give identical tensors (tested in ``tests/test_nuplan_features.py``).
+  :func:`raw_scene_from_history` and give identical tensors (tested by
+  ``test_scenario_and_simulation_paths_give_identical_features`` in the devkit integration tests).
 
 Route: corrected once against the ego state at the scenario's start (iteration 0) - what the planner does on its
 first step - with :func:`nuplan_pidimt.features.route.correct_route` on a graph read by :func:`route_graph`.
@@ -22,31 +23,17 @@ from nuplan.common.actor_state.ego_state import EgoState
 from nuplan.common.actor_state.state_representation import Point2D
 from nuplan.common.actor_state.tracked_objects_types import TrackedObjectType
 from nuplan.common.maps.abstract_map import AbstractMap
-from nuplan.common.maps.maps_datatypes import SemanticMapLayer, TrafficLightStatusData
+from nuplan.common.maps.maps_datatypes import TrafficLightStatusData
 from nuplan.planning.scenario_builder.abstract_scenario import AbstractScenario
 from nuplan.planning.simulation.observation.observation_type import DetectionsTracks
 from nuplan.planning.simulation.planner.abstract_planner import PlannerInitialization, PlannerInput
 
 from nuplan_pidimt.config import FeatureConfig
 from nuplan_pidimt.features.builder import Features, build_features, build_targets, scene_frame
-from nuplan_pidimt.features.geometry import wrap_angle
-from nuplan_pidimt.features.raw import AgentKind, EgoTrack, MapLane, ObjectFrame, RawFuture, RawScene, StaticKind, \
-    TrafficLight
+from nuplan_pidimt.features.raw import EgoTrack, ObjectFrame, RawFuture, RawScene, TrafficLight
 from nuplan_pidimt.features.route import RoadblockGraph, RouteCorrectionConfig, correct_route
-
-AGENT_TYPES: Dict[TrackedObjectType, AgentKind] = {
-    TrackedObjectType.VEHICLE: AgentKind.VEHICLE,
-    TrackedObjectType.PEDESTRIAN: AgentKind.PEDESTRIAN,
-    TrackedObjectType.BICYCLE: AgentKind.BICYCLE,
-}
-STATIC_TYPES: Dict[TrackedObjectType, StaticKind] = {
-    TrackedObjectType.CZONE_SIGN: StaticKind.CZONE_SIGN,
-    TrackedObjectType.BARRIER: StaticKind.BARRIER,
-    TrackedObjectType.TRAFFIC_CONE: StaticKind.TRAFFIC_CONE,
-    TrackedObjectType.GENERIC_OBJECT: StaticKind.GENERIC,
-}
-_ROADBLOCK_LAYERS = (SemanticMapLayer.ROADBLOCK, SemanticMapLayer.ROADBLOCK_CONNECTOR)
-_LANE_LAYERS = [SemanticMapLayer.LANE, SemanticMapLayer.LANE_CONNECTOR]
+from nuplan_pidimt.geometry.planar import wrap_angle
+from nuplan_pidimt.nuplan.map_reader import AGENT_TYPES, ROADBLOCK_LAYERS, STATIC_TYPES, MapReader, roadblock
 
 
 # --- objects ---------------------------------------------------------------------------------------------------
@@ -90,51 +77,14 @@ def traffic_lights(data: Optional[Iterable[TrafficLightStatusData]]) -> Dict[str
     return out
 
 
-# --- map -------------------------------------------------------------------------------------------------------
-def _coords(polyline: object) -> np.ndarray:
-    return np.asarray(polyline.linestring.coords, dtype=np.float64)[:, :2]  # type: ignore[attr-defined]
-
-
-def map_lanes(map_api: AbstractMap, x: float, y: float, radius_m: float,
-              cache: Optional[Dict[str, MapLane]] = None) -> List[MapLane]:
-    """Lanes and lane connectors within ``radius_m`` of (x, y) (the map API's polygon query), sorted by id.
-
-    :param cache: optional {id: MapLane} reused across steps (the map is static).
-    """
-    objs = map_api.get_proximal_map_objects(Point2D(x, y), radius_m, _LANE_LAYERS)
-    out: List[MapLane] = []
-    for layer in _LANE_LAYERS:
-        for obj in objs.get(layer, []):
-            key = f"{int(layer)}:{obj.id}"
-            lane = cache.get(key) if cache is not None else None
-            if lane is None:
-                limit = obj.speed_limit_mps
-                lane = MapLane(str(obj.id), str(obj.get_roadblock_id()), _coords(obj.baseline_path),
-                               _coords(obj.left_boundary), _coords(obj.right_boundary),
-                               float(limit) if limit is not None else None,
-                               layer == SemanticMapLayer.LANE_CONNECTOR)
-                if cache is not None:
-                    cache[key] = lane
-            out.append(lane)
-    out.sort(key=lambda ln: (ln.lane_id, ln.is_connector))
-    return out
-
-
-def _roadblock(map_api: AbstractMap, roadblock_id: str) -> Optional[object]:
-    for layer in _ROADBLOCK_LAYERS:
-        obj = map_api.get_map_object(str(roadblock_id), layer)
-        if obj is not None:
-            return obj
-    return None
-
-
+# --- route -----------------------------------------------------------------------------------------------------
 def start_roadblocks(map_api: AbstractMap, ego_state: EgoState, search_radius_m: float = 5.0) -> List[str]:
     """Roadblocks (and connectors) that contain the ego rear axle, best heading alignment first; when none
     contains it, those within ``search_radius_m``, nearest first."""
     pt = Point2D(ego_state.rear_axle.x, ego_state.rear_axle.y)
     heading = ego_state.rear_axle.heading
     scored: List[Tuple[float, float, str]] = []
-    for layer in _ROADBLOCK_LAYERS:
+    for layer in ROADBLOCK_LAYERS:
         for rb in map_api.get_all_map_objects(pt, layer):
             err = np.pi
             for lane in rb.interior_edges:
@@ -142,8 +92,8 @@ def start_roadblocks(map_api: AbstractMap, ego_state: EgoState, search_radius_m:
                 err = min(err, abs(float(wrap_angle(np.array(pose.heading - heading)))))
             scored.append((err, 0.0, str(rb.id)))
     if not scored:
-        objs = map_api.get_proximal_map_objects(pt, search_radius_m, list(_ROADBLOCK_LAYERS))
-        for layer in _ROADBLOCK_LAYERS:
+        objs = map_api.get_proximal_map_objects(pt, search_radius_m, list(ROADBLOCK_LAYERS))
+        for layer in ROADBLOCK_LAYERS:
             for rb in objs.get(layer, []):
                 scored.append((0.0, float(rb.polygon.distance(Point(pt.x, pt.y))), str(rb.id)))
     scored.sort()
@@ -161,7 +111,7 @@ def route_graph(map_api: AbstractMap, seeds: Sequence[str], max_depth: int) -> R
             queue.append(str(s))
     while queue:
         rid = queue.popleft()
-        obj = _roadblock(map_api, rid)
+        obj = roadblock(map_api, rid)
         nxt = tuple(str(e.id) for e in obj.outgoing_edges) if obj is not None else ()  # type: ignore[attr-defined]
         succ[rid] = nxt
         if depth[rid] >= max_depth:
@@ -174,8 +124,10 @@ def route_graph(map_api: AbstractMap, seeds: Sequence[str], max_depth: int) -> R
 
 
 def corrected_route(map_api: AbstractMap, route_roadblock_ids: Sequence[str], ego_state: EgoState,
-                    cfg: RouteCorrectionConfig = RouteCorrectionConfig()) -> List[str]:
-    """The route after :func:`correct_route` against the ego state (off-route start, gaps, loops)."""
+                    cfg: Optional[RouteCorrectionConfig] = None) -> List[str]:
+    """The route after :func:`correct_route` against the ego state (off-route start, gaps, loops); ``cfg``
+    defaults to :class:`RouteCorrectionConfig`'s defaults."""
+    cfg = cfg if cfg is not None else RouteCorrectionConfig()
     route = [str(r) for r in route_roadblock_ids]
     starts = start_roadblocks(map_api, ego_state)
     graph = route_graph(map_api, list(dict.fromkeys(starts + route)), cfg.max_search_depth)
@@ -186,14 +138,20 @@ def corrected_route(map_api: AbstractMap, route_roadblock_ids: Sequence[str], eg
 def raw_scene_from_history(ego_states: Sequence[EgoState], observations: Sequence[DetectionsTracks],
                            traffic_light_data: Optional[Iterable[TrafficLightStatusData]], map_api: AbstractMap,
                            route_roadblock_ids: Sequence[str], cfg: FeatureConfig,
-                           lane_cache: Optional[Dict[str, MapLane]] = None) -> RawScene:
+                           map_reader: Optional[MapReader] = None) -> RawScene:
     """Aligned ego / observation histories (ascending, last = now) -> :class:`RawScene`.
 
     Only entries inside the history window (``cfg.history_s`` plus half a step) are converted; the feature
     function matches them to its grid by timestamp.
+
+    :param map_reader: the run's reader of ``map_api`` (its lane cache is kept across steps); a fresh one when None.
     """
     if len(ego_states) != len(observations):
         raise ValueError(f"{len(ego_states)} ego states but {len(observations)} observations")
+    if map_reader is None:
+        map_reader = MapReader(map_api)
+    elif map_reader.map_api is not map_api:
+        raise ValueError("raw_scene_from_history: map_reader reads another map API than map_api")
     t_now = ego_states[-1].time_point.time_s
     keep = [i for i, s in enumerate(ego_states) if t_now - s.time_point.time_s <= cfg.history_s + 0.5 * cfg.past_dt_s]
     ego_states = [ego_states[i] for i in keep]
@@ -202,23 +160,24 @@ def raw_scene_from_history(ego_states: Sequence[EgoState], observations: Sequenc
     frames = [object_frame(o, s.time_point.time_s, AGENT_TYPES) for s, o in zip(ego_states, observations)]
     static = object_frame(observations[-1], t_now, STATIC_TYPES)
     x, y, _ = ego.current_pose
-    lanes = map_lanes(map_api, x, y, cfg.map_radius_m, lane_cache)
+    lanes = map_reader.map_lanes(x, y, cfg.map_radius_m)
     return RawScene(ego=ego, agent_frames=frames, static_objects=static, lanes=lanes,
                     traffic_lights=traffic_lights(traffic_light_data), route_roadblock_ids=tuple(route_roadblock_ids))
 
 
 def raw_scene_from_simulation(current_input: PlannerInput, initialization: PlannerInitialization,
                               cfg: FeatureConfig, route_roadblock_ids: Optional[Sequence[str]] = None,
-                              lane_cache: Optional[Dict[str, MapLane]] = None) -> RawScene:
+                              map_reader: Optional[MapReader] = None) -> RawScene:
     """A simulation step -> :class:`RawScene`.
 
     :param route_roadblock_ids: the corrected route (the planner corrects once, on its first step); defaults to
         ``initialization.route_roadblock_ids`` as given.
+    :param map_reader: the planner's reader of ``initialization.map_api`` (one per run: its lane cache is kept).
     """
     history = current_input.history
     route = initialization.route_roadblock_ids if route_roadblock_ids is None else route_roadblock_ids
     return raw_scene_from_history(list(history.ego_states), list(history.observations),
-                                  current_input.traffic_light_data, initialization.map_api, route, cfg, lane_cache)
+                                  current_input.traffic_light_data, initialization.map_api, route, cfg, map_reader)
 
 
 def scenario_history(scenario: AbstractScenario, iteration: int, cfg: FeatureConfig

@@ -7,7 +7,8 @@ Per step (:meth:`PiDiMTPlanner.compute_planner_trajectory`), as numbered steps:
    training cache, :func:`~nuplan_pidimt.features.builder.build_features`);
 3. sample a plan (:func:`nuplan_pidimt.inference.sample_plans`: DPM-Solver++, temperature, PHNN), seeded from
    ``seed + iteration`` so a run is deterministic;
-4. optionally refine it (PDM-style, :mod:`nuplan_pidimt.refine` via :mod:`nuplan_pidimt.nuplan.refine_adapter`);
+4. refine it where the mode says so (:class:`PlannerMode`; PDM-style, :mod:`nuplan_pidimt.refine` via
+   :mod:`nuplan_pidimt.nuplan.refine_adapter`);
 5. convert to global ``EgoState`` s with velocities / accelerations from the poses
    (:func:`~nuplan_pidimt.features.trajectory.plan_dynamics`), first state = the current ego state.
 
@@ -22,13 +23,13 @@ Set-up problems are not fallbacks: a bad setting fails the constructor, and :fun
 """
 from __future__ import annotations
 
+import enum
 import logging
 import math
 import re
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Set, Tuple, Type
+from typing import TYPE_CHECKING, Any, Dict, List, Mapping, Optional, Set, Tuple, Type
 
 import numpy as np
 import torch
@@ -42,40 +43,95 @@ from nuplan.planning.simulation.planner.planner_report import PlannerReport
 from nuplan.planning.simulation.trajectory.abstract_trajectory import AbstractTrajectory
 from nuplan.planning.simulation.trajectory.interpolated_trajectory import InterpolatedTrajectory
 
-from nuplan_pidimt.config import CarriagewayConfig, CollisionGuidanceConfig, FeatureConfig, SpeedSmoothingConfig, \
-    check_bool, check_number
+from nuplan_pidimt.checkpoint import resolve_checkpoint_path
+from nuplan_pidimt.config import DEFAULT_TEMPERATURE, CarriagewayConfig, CollisionGuidanceConfig, FeatureConfig, \
+    SpeedSmoothingConfig, check_bool, check_number
 from nuplan_pidimt.features.builder import build_features, collate, lanes_in_range, nearest_lane, scene_frame
-from nuplan_pidimt.features.raw import MapLane, RawScene
+from nuplan_pidimt.features.raw import RawScene
 from nuplan_pidimt.features.route import RouteCorrectionConfig
 from nuplan_pidimt.features.trajectory import fallback_plan, plan_dynamics, steering_angles
 from nuplan_pidimt.nuplan.debug_record import PlanDebugRecorder
 from nuplan_pidimt.nuplan.feature_builder import corrected_route, raw_scene_from_simulation
+from nuplan_pidimt.nuplan.map_reader import MapReader
+
+if TYPE_CHECKING:  # pragma: no cover - imported where a planner refines (see _refine_config)
+    from nuplan_pidimt.nuplan.refine_adapter import RefineAdapterConfig
+    from nuplan_pidimt.refine.config import RefineConfig
 
 logger = logging.getLogger(__name__)
 
-MODES = ("model", "refine_only")
 DEVICE_PATTERN = re.compile(r"auto|cpu|cuda|cuda:[0-9]+")
 NON_FINITE_EGO = "non-finite ego state"  # fallback reason of an ego pose with NaN / inf
-CHECKPOINT_DIRS = ("checkpoints",)  # searched package-relative, then at the repository root
-DEFAULT_CHECKPOINT_NAMES = ("pidimt_small_route_synth.pt",)  # the default shipped checkpoint (checkpoints/README.md)
 
 
 class PlannerFallback(Exception):
     """A step cannot be planned by the model; the message is the (short, stable) reason."""
 
 
+class PlannerMode(str, enum.Enum):
+    """What plans: the network, the network refined by the PDM-style rules, or the rules alone.
+
+    The one switch of the refinement: ``model_refine`` runs :class:`~nuplan_pidimt.refine.config.RefineConfig`
+    ``mode='refine'`` (the network's plan among the rule proposals), ``refine_only`` runs ``mode='refine_only'``
+    (PDM-Closed-style proposals, no network).
+    """
+
+    MODEL = "model"
+    MODEL_REFINE = "model_refine"
+    REFINE_ONLY = "refine_only"
+
+    @property
+    def uses_model(self) -> bool:
+        """A checkpoint is loaded and sampled."""
+        return self is not PlannerMode.REFINE_ONLY
+
+    @property
+    def refines(self) -> bool:
+        """The PDM-style refinement runs."""
+        return self is not PlannerMode.MODEL
+
+    @property
+    def refine_mode(self) -> str:
+        """The ``RefineConfig.mode`` of this planner mode (``model``: none, the refinement does not run)."""
+        return "refine_only" if self is PlannerMode.REFINE_ONLY else "refine"
+
+    @property
+    def planner_name(self) -> str:
+        """:meth:`PiDiMTPlanner.name` (the devkit's metrics and logs carry it)."""
+        return {PlannerMode.MODEL: "PiDiMTPlanner", PlannerMode.MODEL_REFINE: "PiDiMTRefinePlanner",
+                PlannerMode.REFINE_ONLY: "PiDiMTRefineOnlyPlanner"}[self]
+
+
+MODES = tuple(m.value for m in PlannerMode)
+# keys of the planner's `refine` block that are gone, with what replaced them (a clear error, not a silent change)
+_GONE_REFINE_KEYS = {
+    "enabled": "the planner's mode says whether the plan is refined: mode=model (no refinement), model_refine "
+               "(the network's plan refined) or refine_only (the rules alone)",
+    "mode": "the planner's mode sets it: mode=model_refine for refine, mode=refine_only for refine_only",
+    "adapter": "the adapter's settings are the planner's refine_adapter (RefineAdapterConfig fields)",
+}
+
+
 @dataclass(frozen=True)
 class PiDiMTPlannerConfig:
-    """Run-time settings of :class:`PiDiMTPlanner` (the model config travels inside the checkpoint)."""
+    """Run-time settings of :class:`PiDiMTPlanner` (the model config travels inside the checkpoint).
+
+    Hydra passes the sub-configs as mappings (or null); :meth:`__post_init__` turns them into their dataclasses,
+    validated, so a wrong key or value fails here, before any simulation starts. A switched-off option is None.
+    """
 
     checkpoint_path: Optional[str] = None  # None -> the shipped checkpoint (see resolve_checkpoint_path)
     device: str = "auto"  # auto (CUDA when present) | cpu | cuda | cuda:<i>
     solver_steps: int = 10  # DPM-Solver++ steps per plan
-    temperature: float = 0.0  # std multiplier of the initial latent (0: deterministic; Diffusion Planner: 0.5)
+    temperature: float = DEFAULT_TEMPERATURE  # std multiplier of the initial latent (0: deterministic)
     use_phnn: Optional[bool] = None  # None -> on when the checkpoint's model has an enabled PHNN
     seed: int = 0  # base seed; step i uses seed + i
-    mode: str = "model"  # model | refine_only (no network: the refinement's rule-based proposals only)
-    refine: Optional[Dict[str, Any]] = None  # refinement settings (None / enabled: false -> off)
+    mode: PlannerMode = PlannerMode.MODEL  # model | model_refine | refine_only (hydra gives the value's string)
+    # the refinement's settings, RefineConfig fields over its defaults (its `mode` follows `mode`); None -> its
+    # defaults in model_refine / refine_only; must be None (or empty) in mode model
+    refine: Optional[RefineConfig] = None
+    # what the refinement's adapter reads from the map: RefineAdapterConfig fields over its defaults (refine modes)
+    refine_adapter: Optional[RefineAdapterConfig] = None
     fallback_decel_mps2: float = 2.0  # [m/s^2] comfortable stop of the fallback trajectory
     smoothing_window: int = 3  # [steps] moving average over finite-difference velocities / accelerations
     route_search_depth: int = 8  # [edges] route correction BFS limit
@@ -83,27 +139,26 @@ class PiDiMTPlannerConfig:
     # keep the network's plan, neighbour predictions and refinement proposals per step in planner.debug_record
     # (the simulation log pickles the planner: `pidimt render` draws them)
     debug_record: bool = False
-    # collision constraint on the sampled plan: CollisionGuidanceConfig fields over its defaults (on by default;
-    # None or enabled: false -> off)
-    collision_guidance: Optional[Dict[str, Any]] = field(default_factory=lambda: {"enabled": True})
+    # collision constraint on the sampled plan: CollisionGuidanceConfig fields over its defaults with enabled
+    # true (on by default; None, {} or enabled: false -> off, None)
+    collision_guidance: Optional[CollisionGuidanceConfig] = field(
+        default_factory=lambda: CollisionGuidanceConfig(enabled=True))
     # jerk-penalised re-timing of the final plan from the current speed and acceleration: SpeedSmoothingConfig
-    # fields over its defaults (on by default; None or enabled: false -> off)
-    speed_smoothing: Optional[Dict[str, Any]] = field(default_factory=lambda: {"enabled": True})
-    # lateral projection of the final plan onto the route's lanes: CarriagewayConfig fields over its defaults
-    # (off by default; enabled: true or any field -> on)
-    carriageway: Optional[Dict[str, Any]] = None
+    # fields over its defaults with enabled true (on by default; None, {} or enabled: false -> off, None)
+    speed_smoothing: Optional[SpeedSmoothingConfig] = field(
+        default_factory=lambda: SpeedSmoothingConfig(enabled=True))
+    # lateral projection of the final plan onto the route's lanes: CarriagewayConfig fields over its defaults with
+    # enabled true (off by default; enabled: true or any field -> on)
+    carriageway: Optional[CarriagewayConfig] = None
 
     def __post_init__(self) -> None:
         own = "PiDiMTPlanner"
-        for name in ("collision_guidance", "speed_smoothing", "carriageway", "refine"):
-            value = getattr(self, name)
-            if value is not None and not isinstance(value, Mapping):
-                raise ValueError(f"{own}.{name} must be a mapping of settings or null, got {value!r}")
-        self.collision_config()  # a wrong key or value fails here, before any simulation starts
-        self.smoothing_config()
-        self.carriageway_config()
-        if not isinstance(self.mode, str) or self.mode not in MODES:
-            raise ValueError(f"{own}.mode must be one of {MODES}, got {self.mode!r}")
+        for name, cls in (("collision_guidance", CollisionGuidanceConfig), ("speed_smoothing", SpeedSmoothingConfig),
+                          ("carriageway", CarriagewayConfig)):
+            object.__setattr__(self, name, _sampler_option(name, getattr(self, name), cls))
+        object.__setattr__(self, "mode", _planner_mode(self.mode))
+        object.__setattr__(self, "refine", _refine_config(self.mode, self.refine))
+        object.__setattr__(self, "refine_adapter", _refine_adapter_config(self.mode, self.refine_adapter))
         if not isinstance(self.device, str) or not DEVICE_PATTERN.fullmatch(self.device):
             raise ValueError(f"{own}.device must be auto|cpu|cuda|cuda:<i>, got {self.device!r}")
         if self.checkpoint_path is not None and not isinstance(self.checkpoint_path, str):
@@ -111,7 +166,7 @@ class PiDiMTPlannerConfig:
         check_number(own, "solver_steps", self.solver_steps, 1, integer=True)
         check_number(own, "temperature", self.temperature, 0)
         check_bool(own, "use_phnn", self.use_phnn, optional=True)
-        check_bool(own, "debug_record", getattr(self, "debug_record", False))
+        check_bool(own, "debug_record", self.debug_record)
         check_number(own, "seed", self.seed, integer=True)
         check_number(own, "fallback_decel_mps2", self.fallback_decel_mps2, 0, low_open=True)
         check_number(own, "smoothing_window", self.smoothing_window, 1, integer=True)
@@ -120,24 +175,30 @@ class PiDiMTPlannerConfig:
 
     @property
     def refine_enabled(self) -> bool:
-        return self.mode == "refine_only" or bool(self.refine and self.refine.get("enabled", True))
+        """The PDM-style refinement runs (``mode`` model_refine or refine_only)."""
+        return self.mode.refines
 
     def collision_config(self) -> Optional[CollisionGuidanceConfig]:
         """The validated collision-constraint config, or None when off."""
-        return _sampler_option("collision_guidance", self.collision_guidance, CollisionGuidanceConfig)
+        return self.collision_guidance
 
     def smoothing_config(self) -> Optional[SpeedSmoothingConfig]:
         """The validated speed-smoothing config, or None when off."""
-        return _sampler_option("speed_smoothing", self.speed_smoothing, SpeedSmoothingConfig)
+        return self.speed_smoothing
 
     def carriageway_config(self) -> Optional[CarriagewayConfig]:
         """The validated carriageway-projection config, or None when off."""
-        return _sampler_option("carriageway", self.carriageway, CarriagewayConfig)
+        return self.carriageway
 
 
-def _sampler_option(name: str, value: Optional[Mapping[str, Any]], cls: Type[Any]) -> Any:
-    """``cls(**value)`` with ``enabled`` defaulting to True; None when the option is off. A wrong key or value is a
-    ValueError naming the planner field."""
+def _sampler_option(name: str, value: Any, cls: Type[Any]) -> Any:
+    """``cls(**value)`` with ``enabled`` defaulting to True (an instance of ``cls`` is kept); None when the option
+    is off (None, an empty mapping, or ``enabled: false``). A wrong key or value is a ValueError naming the planner
+    field."""
+    if isinstance(value, cls):
+        return value if value.enabled else None
+    if value is not None and not isinstance(value, Mapping):
+        raise ValueError(f"PiDiMTPlanner.{name} must be a mapping of settings or null, got {value!r}")
     if not value:
         return None
     fields = dict(value)
@@ -147,6 +208,60 @@ def _sampler_option(name: str, value: Optional[Mapping[str, Any]], cls: Type[Any
     except (TypeError, ValueError) as e:
         raise ValueError(f"PiDiMTPlanner.{name}: {e}") from None
     return cfg if cfg.enabled else None
+
+
+def _planner_mode(value: Any) -> PlannerMode:
+    try:
+        return PlannerMode(value)
+    except ValueError:
+        raise ValueError(f"PiDiMTPlanner.mode must be one of {MODES}, got {value!r}") from None
+
+
+def _refine_settings(mode: PlannerMode, name: str, value: Any, cls: Type[Any]) -> Optional[Dict[str, Any]]:
+    """The mapping of a refinement sub-config (None when not given); a given one in mode ``model`` is an error."""
+    if value is not None and not isinstance(value, (Mapping, cls)):
+        raise ValueError(f"PiDiMTPlanner.{name} must be a mapping of settings or null, got {value!r}")
+    if not mode.refines and value:
+        raise ValueError(f"PiDiMTPlanner.{name} is set but mode={mode.value} runs no refinement; set "
+                         f"mode=model_refine (the network's plan refined) or refine_only, or {name}=null")
+    return None if value is None or isinstance(value, cls) else dict(value)
+
+
+def _refine_config(mode: PlannerMode, value: Any) -> Optional[RefineConfig]:
+    """The refinement's :class:`RefineConfig` (None in mode ``model``), its ``mode`` that of the planner mode."""
+    from nuplan_pidimt.refine.config import RefineConfig  # only planners that refine import the refinement
+
+    settings = _refine_settings(mode, "refine", value, RefineConfig)
+    if not mode.refines:
+        return None
+    if settings is None and value is not None:  # a RefineConfig
+        if value.mode != mode.refine_mode:
+            raise ValueError(f"PiDiMTPlanner.refine.mode={value.mode!r} contradicts mode={mode.value} (which "
+                             f"runs the refinement's {mode.refine_mode!r})")
+        return value
+    settings = settings or {}
+    gone = sorted(set(settings) & set(_GONE_REFINE_KEYS))
+    if gone:
+        raise ValueError(f"PiDiMTPlanner.refine.{gone[0]} is no longer a setting: {_GONE_REFINE_KEYS[gone[0]]}")
+    try:
+        return RefineConfig.from_dict({**settings, "mode": mode.refine_mode})
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"PiDiMTPlanner.refine: {e}") from None
+
+
+def _refine_adapter_config(mode: PlannerMode, value: Any) -> Optional[RefineAdapterConfig]:
+    """The refinement adapter's :class:`RefineAdapterConfig` (its defaults when not given; None in mode ``model``)."""
+    from nuplan_pidimt.nuplan.refine_adapter import RefineAdapterConfig  # only planners that refine import it
+
+    settings = _refine_settings(mode, "refine_adapter", value, RefineAdapterConfig)
+    if not mode.refines:
+        return None
+    if settings is None:
+        return value if value is not None else RefineAdapterConfig()
+    try:
+        return RefineAdapterConfig(**settings)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"PiDiMTPlanner.refine_adapter: {e}") from None
 
 
 @dataclass(frozen=True)
@@ -185,7 +300,7 @@ def resolve_device(device: str) -> torch.device:
 
 def check_planner_setup(**kwargs: Any) -> PiDiMTPlannerConfig:
     """Everything :meth:`PiDiMTPlanner.initialize` could fail on, checked up front (``nuplan run_simulation``
-    calls it before the first simulation): the settings, the device, and in ``model`` mode the checkpoint, read
+    calls it before the first simulation): the settings, the device, and where a network runs the checkpoint, read
     and built into the network on the CPU (every weight present and of the right shape).
 
     :raises ValueError / TypeError: a bad setting. :raises RuntimeError: the device does not exist.
@@ -194,67 +309,10 @@ def check_planner_setup(**kwargs: Any) -> PiDiMTPlannerConfig:
     from nuplan_pidimt.checkpoint import build_model, load_checkpoint
 
     cfg = PiDiMTPlannerConfig(**kwargs)
-    if cfg.mode == "model":
+    if cfg.mode.uses_model:
         resolve_device(cfg.device)
         build_model(load_checkpoint(resolve_checkpoint_path(cfg.checkpoint_path)), use_ema=True, device="cpu")
     return cfg
-
-
-def _hydra_original_cwd() -> Optional[Path]:
-    """The working directory a hydra run started in (the devkit's scripts change into their output folder)."""
-    try:
-        from hydra.core.hydra_config import HydraConfig
-
-        return Path(HydraConfig.get().runtime.cwd) if HydraConfig.initialized() else None
-    except Exception:  # noqa: BLE001 - no hydra, or no run: the current directory is the only one
-        return None
-
-
-def shipped_checkpoint_dirs() -> List[Path]:
-    """The folders holding shipped checkpoints: ``checkpoints/`` inside the package, then at the repository root."""
-    pkg = Path(__file__).resolve().parents[1]
-    return [base / sub for base in (pkg, pkg.parent) for sub in CHECKPOINT_DIRS]
-
-
-def resolve_checkpoint_path(path: Optional[str]) -> Path:
-    """The checkpoint file a planner loads.
-
-    * ``None`` / empty: the default shipped checkpoint: in :func:`shipped_checkpoint_dirs`, the first of
-      ``DEFAULT_CHECKPOINT_NAMES`` present, else the only ``*.pt`` there;
-    * a bare file name that is not a file in the working directory (``pidimt_small_synth_stage2.pt``): that
-      shipped checkpoint;
-    * anything else: the path itself (``~`` expanded; a relative path not found here is looked up in the
-      directory a hydra run started in); a missing file is reported by the loader.
-
-    :raises FileNotFoundError: naming the folders searched and what they hold.
-    """
-    dirs = shipped_checkpoint_dirs()
-    if path:
-        p = Path(path).expanduser()
-        if not p.is_absolute() and not p.is_file():  # relative to where the run started (hydra changes directory)
-            cwd = _hydra_original_cwd()
-            if cwd is not None and (cwd / p).is_file():
-                return cwd / p
-        if p.is_file() or p.parent != Path("."):
-            return p
-        for d in dirs:
-            if (d / p.name).is_file():
-                return d / p.name
-        return p
-    for d in dirs:
-        if not d.is_dir():
-            continue
-        for name in DEFAULT_CHECKPOINT_NAMES:
-            if (d / name).is_file():
-                return d / name
-        found = sorted(d.glob("*.pt"))
-        if len(found) == 1:
-            return found[0]
-        if found:
-            raise FileNotFoundError(f"several checkpoints in {d} ({[f.name for f in found]}) and none of "
-                                    f"{list(DEFAULT_CHECKPOINT_NAMES)}; set planner.pidimt.checkpoint_path")
-    raise FileNotFoundError(f"no shipped checkpoint found (searched {[str(d) for d in dirs]}); set "
-                            f"planner.pidimt.checkpoint_path")
 
 
 class PiDiMTPlanner(AbstractPlanner):
@@ -270,11 +328,9 @@ class PiDiMTPlanner(AbstractPlanner):
         self._features_cfg = FeatureConfig()
         self._initialization: Optional[PlannerInitialization] = None
         self._route: Optional[List[str]] = None
-        self._lane_cache: Dict[str, MapLane] = {}
+        self._map_reader: Optional[MapReader] = None  # the run's one map cache, built in initialize
         self._refiner: Any = None
-        self._collision: Any = None
-        self._smoother: Any = None
-        self._carriageway: Any = None
+        self._post: Any = None  # the plan post-processing (nuplan_pidimt.postprocess), built in initialize
         self._logged_reasons: Set[str] = set()
         self._fallback_reasons: Dict[str, int] = {}
         self._feature_building_runtimes: List[float] = []
@@ -285,9 +341,7 @@ class PiDiMTPlanner(AbstractPlanner):
 
     # --- AbstractPlanner ---------------------------------------------------------------------------------------
     def name(self) -> str:
-        if self._cfg.mode == "refine_only":
-            return "PiDiMTRefineOnlyPlanner"
-        return "PiDiMTRefinePlanner" if self._cfg.refine_enabled else "PiDiMTPlanner"
+        return PlannerMode(self._cfg.mode).planner_name  # PlannerMode() also reads a log pickled with a str mode
 
     def observation_type(self) -> Type[Observation]:
         return DetectionsTracks  # type: ignore[return-value]
@@ -298,36 +352,27 @@ class PiDiMTPlanner(AbstractPlanner):
 
         self._initialization = initialization
         self._route = None
-        self._lane_cache = {}
+        self._map_reader = MapReader(initialization.map_api)
         self.debug_record = PlanDebugRecorder() if self._cfg.debug_record else None
         if self._cfg.num_threads is not None:
             torch.set_num_threads(self._cfg.num_threads)
-        if self._cfg.mode == "model":
+        if self._cfg.mode.uses_model:
             self._device = resolve_device(self._cfg.device)
             path = resolve_checkpoint_path(self._cfg.checkpoint_path)
             ckpt = load_checkpoint(path)
             self._model = build_model(ckpt, use_ema=True, device=self._device)
             self._features_cfg = self._model.cfg.features  # type: ignore[union-attr]
-            collision_cfg = self._cfg.collision_config()
-            if collision_cfg is not None:
-                from nuplan_pidimt.physics.collision import CollisionGuidance
+            from nuplan_pidimt.postprocess.pipeline import PostProcessing
 
-                self._collision = CollisionGuidance(collision_cfg, self._features_cfg)
-            smoothing_cfg = self._cfg.smoothing_config()
-            if smoothing_cfg is not None:
-                from nuplan_pidimt.physics.speed_profile import SpeedSmoother
-
-                self._smoother = SpeedSmoother(smoothing_cfg, self._features_cfg)
-            carriageway_cfg = self._cfg.carriageway_config()
-            if carriageway_cfg is not None:
-                from nuplan_pidimt.physics.carriageway import CarriagewayProjection
-
-                self._carriageway = CarriagewayProjection(carriageway_cfg, self._features_cfg)
+            # the plan post-processing, built once: collision constraint, speed smoothing, carriageway projection
+            self._post = PostProcessing.from_configs(self._features_cfg, collision=self._cfg.collision_config(),
+                                                     smoothing=self._cfg.smoothing_config(),
+                                                     carriageway=self._cfg.carriageway_config())
         if self._cfg.refine_enabled:
             from nuplan_pidimt.nuplan import refine_adapter
 
-            self._refiner = refine_adapter.build_refiner(self._cfg.refine or {}, initialization,
-                                                         self._features_cfg)
+            self._refiner = refine_adapter.build_refiner(self._cfg.refine, initialization, self._features_cfg,
+                                                         self._map_reader, self._cfg.refine_adapter)
 
     def compute_planner_trajectory(self, current_input: PlannerInput) -> AbstractTrajectory:
         ego_state = current_input.history.current_state[0]
@@ -372,7 +417,7 @@ class PiDiMTPlanner(AbstractPlanner):
                                           ego_state, RouteCorrectionConfig(self._cfg.route_search_depth))
         # 2. the raw scene (features are built in _plan)
         raw = raw_scene_from_simulation(current_input, self._initialization, self._features_cfg, self._route,
-                                        self._lane_cache)
+                                        self._map_reader)
         self._feature_building_runtimes.append(time.perf_counter() - t0)
         return raw
 
@@ -395,11 +440,9 @@ class PiDiMTPlanner(AbstractPlanner):
             t0 = time.perf_counter()
             gen = torch.Generator(device="cpu").manual_seed(self._cfg.seed + int(current_input.iteration.index))
             out = sample_plans(self._model, batch, steps=self._cfg.solver_steps, temperature=self._cfg.temperature,
-                               generator=gen, use_phnn=self._cfg.use_phnn, collision=self._collision,
-                               smoother=self._smoother)
+                               generator=gen, use_phnn=self._cfg.use_phnn, post=self._post)
             plan = out.ego[0].detach().cpu().numpy().astype(np.float64)
-            if self._carriageway is not None and np.all(np.isfinite(plan)):  # keep it on the route's lanes
-                plan = self._carriageway(plan, raw, frame)
+            plan = self._post.project(plan, raw, frame)  # the carriageway projection: keep it on the route's lanes
             if frame is not None:  # route frame (s, d, relative heading) -> ego frame
                 plan = frame.poses_to_ego(plan)
             self._inference_runtimes.append(time.perf_counter() - t0)

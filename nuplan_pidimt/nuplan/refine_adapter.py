@@ -1,8 +1,9 @@
 """Thin devkit adapter of the refiner: builds :class:`~nuplan_pidimt.refine.RefineInputs` from devkit objects.
 
-All the logic lives in the devkit-free :mod:`nuplan_pidimt.refine`; this module only reads the map API, the ego
-state, the detections and the traffic lights (map objects are cached: the map is static), and converts the
-refiner's global trajectory back to the planner's ego frame.
+All the logic lives in the devkit-free :mod:`nuplan_pidimt.refine`; this module only reads the map (through the
+run's :class:`~nuplan_pidimt.nuplan.map_reader.MapReader`, whose lane cache it shares with the feature extraction),
+the ego state, the detections and the traffic lights, and converts the refiner's global trajectory back to the
+planner's ego frame.
 
 Planner hook: :func:`build_refiner` -> :class:`DevkitRefiner`, whose ``refine(plan, raw, current_input)`` takes the
 model's ego-frame plan [T, 3] (None in refine-only mode) and returns the refined ego-frame plan [T, 3].
@@ -26,6 +27,8 @@ from nuplan.common.maps.maps_datatypes import SemanticMapLayer, TrafficLightStat
 from nuplan.planning.simulation.observation.observation_type import DetectionsTracks
 from shapely.geometry import Point
 
+from nuplan_pidimt.geometry.planar import poses_to_global, poses_to_local, wrap_angle_atan2
+from nuplan_pidimt.nuplan.map_reader import AGENT_TYPES, MapReader, polyline_coords, roadblock
 from nuplan_pidimt.refine import (
     AgentsArray,
     AgentType,
@@ -48,10 +51,7 @@ from nuplan_pidimt.refine.observation.centerline import (
 
 logger = logging.getLogger(__name__)
 
-_AGENT_TYPES = {TrackedObjectType.VEHICLE: AgentType.VEHICLE, TrackedObjectType.PEDESTRIAN: AgentType.PEDESTRIAN,
-                TrackedObjectType.BICYCLE: AgentType.BICYCLE}
-_ROADBLOCK_LAYERS = (SemanticMapLayer.ROADBLOCK, SemanticMapLayer.ROADBLOCK_CONNECTOR)
-_LANE_LAYERS = [SemanticMapLayer.LANE, SemanticMapLayer.LANE_CONNECTOR]
+_AGENT_TYPES = {t: AgentType[kind.name] for t, kind in AGENT_TYPES.items()}  # the features' agents, by name
 _DRIVABLE_LAYERS = [SemanticMapLayer.ROADBLOCK, SemanticMapLayer.ROADBLOCK_CONNECTOR, SemanticMapLayer.CARPARK_AREA,
                     SemanticMapLayer.INTERSECTION]
 
@@ -160,29 +160,17 @@ def agents_array(observation: DetectionsTracks, center_xy: Tuple[float, float], 
     return AgentsArray(states, np.array(sizes), np.array(types), predictions=predictions, ids=ids)
 
 
-def _roadblock(map_api: AbstractMap, roadblock_id: str) -> Optional[Any]:
-    for layer in _ROADBLOCK_LAYERS:
-        obj = map_api.get_map_object(str(roadblock_id), layer)
-        if obj is not None:
-            return obj
-    return None
-
-
-def _baseline(lane: Any) -> np.ndarray:
-    return np.asarray(lane.baseline_path.linestring.coords, dtype=np.float64)[:, :2]
-
-
 def route_lane_graph(map_api: AbstractMap, route_roadblock_ids: Sequence[str]) -> LaneGraph:
     """Lanes of the route's roadblocks as a :class:`LaneGraph` (successors, lengths, baselines, speed limits)."""
     graph = LaneGraph()
     for rid in dict.fromkeys(str(r) for r in route_roadblock_ids):
-        rb = _roadblock(map_api, rid)
+        rb = roadblock(map_api, rid)
         if rb is None:
             continue
         for lane in rb.interior_edges:
             limit = lane.speed_limit_mps
             graph.add(LaneNode(str(lane.id), rid, tuple(str(e.id) for e in lane.outgoing_edges),
-                               float(lane.baseline_path.length), _baseline(lane),
+                               float(lane.baseline_path.length), polyline_coords(lane.baseline_path),
                                float(limit) if limit is not None else float("nan"), lane.polygon))
     return graph
 
@@ -209,25 +197,6 @@ def drivable_area(map_api: AbstractMap, xy: Tuple[float, float], radius_m: float
     return shapely.union_all(np.array(polys, dtype=object))
 
 
-def lane_items(map_api: AbstractMap, xy: Tuple[float, float], radius_m: float,
-               cache: Optional[Dict[str, LaneItem]] = None) -> List[LaneItem]:
-    """Lanes and lane connectors within ``radius_m`` (polygon, baseline, speed limit), cached by id."""
-    objs = map_api.get_proximal_map_objects(Point2D(*xy), radius_m, _LANE_LAYERS)
-    out: List[LaneItem] = []
-    for layer in _LANE_LAYERS:
-        for obj in objs.get(layer, []):
-            key = f"{int(layer)}:{obj.id}"
-            item = cache.get(key) if cache is not None else None
-            if item is None:
-                limit = obj.speed_limit_mps
-                item = LaneItem(obj.polygon, _baseline(obj), float(limit) if limit is not None else float("nan"),
-                                str(obj.id))
-                if cache is not None:
-                    cache[key] = item
-            out.append(item)
-    return out
-
-
 def red_light_polygons(map_api: AbstractMap, traffic_light_data: Optional[Sequence[TrafficLightStatusData]],
                        route_roadblock_ids: Sequence[str]) -> List[Any]:
     """Polygons of red lane connectors whose roadblock connector is on the route."""
@@ -242,36 +211,17 @@ def red_light_polygons(map_api: AbstractMap, traffic_light_data: Optional[Sequen
     return out
 
 
-def ego_to_global(plan: np.ndarray, pose: Tuple[float, float, float]) -> np.ndarray:
-    """Ego-frame poses [T, 3] -> global [T, 3]."""
-    x0, y0, h0 = pose
-    c, s = np.cos(h0), np.sin(h0)
-    out = np.empty((len(plan), 3))
-    out[:, 0] = x0 + c * plan[:, 0] - s * plan[:, 1]
-    out[:, 1] = y0 + s * plan[:, 0] + c * plan[:, 1]
-    out[:, 2] = plan[:, 2] + h0
-    return out
-
-
-def global_to_ego(poses: np.ndarray, pose: Tuple[float, float, float]) -> np.ndarray:
-    """Global poses [T, 3] -> ego frame [T, 3] (heading wrapped)."""
-    x0, y0, h0 = pose
-    c, s = np.cos(h0), np.sin(h0)
-    dx, dy = poses[:, 0] - x0, poses[:, 1] - y0
-    h = poses[:, 2] - h0
-    return np.stack([c * dx + s * dy, -s * dx + c * dy, np.arctan2(np.sin(h), np.cos(h))], axis=1)
-
-
 class MapCache:
     """Static-map queries reused across steps: drivable area and lanes per grid cell of ``cell_m`` (queried with
-    the radius grown by a cell diagonal, so every ego position in the cell is covered), lane items by id."""
+    the radius grown by a cell diagonal, so every ego position in the cell is covered); the lane items themselves
+    come from the reader's one lane cache."""
 
-    def __init__(self, cell_m: float = 10.0, max_cells: int = 64) -> None:
+    def __init__(self, map_reader: MapReader, cell_m: float = 10.0, max_cells: int = 64) -> None:
+        self.map_reader = map_reader
         self.cell_m, self.max_cells = cell_m, max_cells
         self.cells: Dict[Tuple[int, int, float], Tuple[Any, List[LaneItem]]] = {}
-        self.lane_items: Dict[str, LaneItem] = {}
 
-    def get(self, map_api: AbstractMap, xy: Tuple[float, float], radius_m: float) -> Tuple[Any, List[LaneItem]]:
+    def get(self, xy: Tuple[float, float], radius_m: float) -> Tuple[Any, List[LaneItem]]:
         i, j = int(np.floor(xy[0] / self.cell_m)), int(np.floor(xy[1] / self.cell_m))
         key = (i, j, radius_m)
         if key not in self.cells:
@@ -279,7 +229,8 @@ class MapCache:
             r = radius_m + self.cell_m * np.sqrt(2.0) / 2.0
             if len(self.cells) >= self.max_cells:
                 self.cells.pop(next(iter(self.cells)))
-            self.cells[key] = (drivable_area(map_api, centre, r), lane_items(map_api, centre, r, self.lane_items))
+            self.cells[key] = (drivable_area(self.map_reader.map_api, centre, r),
+                               self.map_reader.lane_items(centre, r))
         return self.cells[key]
 
 
@@ -294,7 +245,7 @@ def build_refine_inputs(ego_state: EgoState, observation: DetectionsTracks, map_
     """Everything the refiner needs for one step, from devkit objects.
 
     :param graph: the route's lane graph (built here when None; the map is static, so callers cache it).
-    :param map_cache: reused drivable area / lanes (built fresh when None).
+    :param map_cache: reused drivable area / lanes over ``map_api`` (built fresh when None).
     :param predictions_by_track: optional predicted global poses per track token (see :func:`agents_array`).
     :param ego_history: optional driven past (:func:`ego_history_array`), for the comfort check.
     :raises ValueError: when the route has no lanes near the ego (the planner falls back).
@@ -311,7 +262,11 @@ def build_refine_inputs(ego_state: EgoState, observation: DetectionsTracks, map_
     start = start_lane(graph, xy[0], xy[1], float(ego[2]), candidates)
     lanes = route_lane_search(graph, [start], route_roadblock_ids, cfg.max_route_roadblocks)
     centerline, limits = build_centerline(graph, lanes, cfg.centerline_resolution_m, unknown_speed_limit_mps)
-    area, lane_list = (map_cache if map_cache is not None else MapCache()).get(map_api, xy, cfg.map_radius_m)
+    if map_cache is None:
+        map_cache = MapCache(MapReader(map_api))
+    elif map_cache.map_reader.map_api is not map_api:
+        raise ValueError("build_refine_inputs: map_cache reads another map API than map_api")
+    area, lane_list = map_cache.get(xy, cfg.map_radius_m)
     return RefineInputs(
         ego_state=ego,
         centerline=centerline,
@@ -331,15 +286,19 @@ class DevkitRefiner:
     """The planner's refinement stage: devkit objects in, refined ego-frame plan out.
 
     :param refine_cfg: the refiner's configuration; :param adapter_cfg: what is read from the map.
+    :param map_reader: the run's reader of ``map_api`` (shared with the feature extraction); a new one when None.
     """
 
     def __init__(self, map_api: AbstractMap, refine_cfg: RefineConfig,
-                 adapter_cfg: RefineAdapterConfig = RefineAdapterConfig()) -> None:
+                 adapter_cfg: RefineAdapterConfig = RefineAdapterConfig(),
+                 map_reader: Optional[MapReader] = None) -> None:
+        if map_reader is not None and map_reader.map_api is not map_api:
+            raise ValueError("DevkitRefiner: map_reader reads another map API than map_api")
         self.map_api = map_api
         self.refiner = Refiner(refine_cfg)
         self.adapter_cfg = adapter_cfg
         self._graphs: Dict[Tuple[str, ...], LaneGraph] = {}
-        self._map_cache = MapCache()
+        self._map_cache = MapCache(map_reader if map_reader is not None else MapReader(map_api))
         self.last_result: Optional[RefineResult] = None
 
     @property
@@ -363,15 +322,15 @@ class DevkitRefiner:
             (the model's neighbour predictions; used when ``forecast: predictions``).
         """
         pose = (ego_state.rear_axle.x, ego_state.rear_axle.y, ego_state.rear_axle.heading)
-        learned = ego_to_global(np.asarray(plan_ego_frame, dtype=np.float64)[:, :3], pose) \
+        learned = poses_to_global(np.asarray(plan_ego_frame, dtype=np.float64)[:, :3], pose, wrap=None) \
             if plan_ego_frame is not None else None
-        preds = {k: ego_to_global(np.asarray(v, dtype=np.float64)[:, :3], pose)
+        preds = {k: poses_to_global(np.asarray(v, dtype=np.float64)[:, :3], pose, wrap=None)
                  for k, v in (predictions_ego_frame or {}).items()}
         inputs = build_refine_inputs(ego_state, observation, self.map_api, route, traffic_light_data, learned,
                                      self.adapter_cfg, self.cfg.unknown_speed_limit_mps, self.graph_for(route),
                                      self._map_cache, preds or None, self.cfg.dt_s, ego_history)
         self.last_result = self.refiner(inputs)
-        return global_to_ego(self.last_result.trajectory[1:, :3], pose)
+        return poses_to_local(self.last_result.trajectory[1:, :3], pose, wrap=wrap_angle_atan2)
 
     def refine(self, plan: Optional[np.ndarray], raw: Any, current_input: Any,
                predictions_ego_frame: Optional[Mapping[str, np.ndarray]] = None) -> np.ndarray:
@@ -386,15 +345,15 @@ class DevkitRefiner:
                                 predictions_ego_frame, history)
 
 
-def build_refiner(settings: Mapping[str, Any], initialization: Any, features_cfg: Any = None) -> DevkitRefiner:
-    """Planner factory. ``settings`` = the planner YAML's ``refine`` block: optional ``enabled`` and ``adapter``
-    (a :class:`RefineAdapterConfig` mapping); every other key overrides :class:`RefineConfig` (defaults =
-    ``config/refine/default.yaml``). The output horizon follows ``features_cfg`` (future steps x dt) when given.
+def build_refiner(cfg: RefineConfig, initialization: Any, features_cfg: Any = None,
+                  map_reader: Optional[MapReader] = None,
+                  adapter: Optional[RefineAdapterConfig] = None) -> DevkitRefiner:
+    """Planner factory. ``cfg`` = the planner's refinement config (``PiDiMTPlannerConfig.refine``), ``adapter``
+    its ``refine_adapter`` (None: the defaults). The output horizon follows ``features_cfg`` (future steps x dt)
+    when given. ``map_reader``: the planner's reader of ``initialization.map_api`` (one lane cache for features and
+    refiner).
     """
-    settings = dict(settings or {})
-    settings.pop("enabled", None)
-    adapter = RefineAdapterConfig(**dict(settings.pop("adapter", {}) or {}))
-    cfg = RefineConfig.from_dict(settings)
+    adapter = adapter if adapter is not None else RefineAdapterConfig()
     if features_cfg is not None:
         dt = float(features_cfg.future_dt_s)
         if abs(dt - cfg.dt_s) > 1e-9:
@@ -402,4 +361,4 @@ def build_refiner(settings: Mapping[str, Any], initialization: Any, features_cfg
         horizon = features_cfg.future_steps * dt
         cfg = dataclasses.replace(cfg, output_horizon_s=horizon,
                                   proposal_horizon_s=min(cfg.proposal_horizon_s, horizon))
-    return DevkitRefiner(initialization.map_api, cfg, adapter)
+    return DevkitRefiner(initialization.map_api, cfg, adapter, map_reader)

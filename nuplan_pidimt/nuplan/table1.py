@@ -381,7 +381,7 @@ def planner_checkpoint(planner: str, extra: Sequence[str]) -> Optional[Path]:
         key, _, v = o.lstrip("+").partition("=")
         if key == f"planner.{planner}.checkpoint_path":
             value = None if v in ("", "null") else v
-    from nuplan_pidimt.nuplan.planner import resolve_checkpoint_path
+    from nuplan_pidimt.checkpoint import resolve_checkpoint_path
 
     return resolve_checkpoint_path(value)
 
@@ -599,7 +599,76 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _synth_root_resolver(synth_root_arg: Optional[str], env_root: Optional[str]) -> Callable[[], Path]:
+    """The synthetic benchmark folder, resolved on first use (generating the embedded one only when needed):
+    ``--synth-root``, else ``$NUPLAN_DATA_ROOT`` when it is one, else the embedded benchmark."""
+    cache: List[Path] = []
+
+    def synth_root() -> Path:
+        if not cache:
+            if synth_root_arg:
+                cache.append(Path(synth_root_arg).expanduser().resolve())
+            elif is_synthetic_root(env_root):
+                cache.append(Path(env_root).resolve())
+            else:
+                from nuplan_pidimt.nuplan.cli import DEFAULT_SYNTH_SEED, synthetic_benchmark
+
+                cache.append(synthetic_benchmark(DEFAULT_SYNTH_SEED))
+        return cache[0]
+
+    return synth_root
+
+
+def _planner_checkpoints(planners: Sequence[str], extra: Sequence[str], collect_only: bool
+                         ) -> Dict[str, Dict[str, str]]:
+    """Planner -> {path, sha256} of the checkpoint it loads (planners without one left out).
+
+    :raises TableError: when a planner's checkpoint cannot be found (skipped instead with ``collect_only``).
+    """
+    checkpoints: Dict[str, Dict[str, str]] = {}
+    for p in planners:
+        try:
+            path = planner_checkpoint(p, extra)
+        except (FileNotFoundError, ImportError) as exc:
+            if collect_only:
+                continue
+            raise TableError(f"planner {p}: {exc}") from None
+        if path is not None:
+            checkpoints[p] = {"path": str(path), "sha256": sha256_file(path)}
+    return checkpoints
+
+
+def _run_cells(cells: Sequence[Cell], out: Path, runner: Callable[..., int], collect_only: bool
+               ) -> Optional[Tuple[Dict[Tuple[str, str, str], Dict[str, Any]], List[str]]]:
+    """Run (or, ``collect_only``, collect) every cell: (records by (split, mode, planner), problems); None when
+    interrupted."""
+    env = {} if os.environ.get("NUPLAN_EXP_ROOT") else {"NUPLAN_EXP_ROOT": str(out / "runs")}
+    records: Dict[Tuple[str, str, str], Dict[str, Any]] = {}
+    problems: List[str] = []
+    for i, c in enumerate(cells):
+        index = f"[{i + 1}/{len(cells)}]"
+        if collect_only:
+            record = collect_cell(c, out)
+            if record is None:
+                problems.append(f"{c.label}: no run in {c.directory(out)}")
+                continue
+        else:
+            try:
+                record = run_cell(c, out, env, runner, index)
+            except KeyboardInterrupt:
+                print(f"\npidimt table: interrupted in {c.label}; run the same command again to resume",
+                      file=sys.stderr)
+                return None
+        records[(c.split.name, c.mode, c.planner)] = record
+        if record.get("stale"):
+            problems.append(f"{c.label}: its run was made with other settings (re-run without --collect-only)")
+        elif record.get("status") != "ok":
+            problems.append(f"{c.label}: {record.get('error') or record.get('status')}")
+    return records, problems
+
+
 def main(argv: Optional[Sequence[str]] = None, runner: Callable[..., int] = run_cell_subprocess) -> int:
+    # 1. the arguments (hydra overrides after `--` go to every cell)
     argv = list(sys.argv[1:] if argv is None else argv)
     extra: List[str] = []
     if "--" in argv:
@@ -616,46 +685,23 @@ def main(argv: Optional[Sequence[str]] = None, runner: Callable[..., int] = run_
 
         print(DEVKIT_MISSING.format(python=sys.executable), file=sys.stderr)
         return 2
+    # 2. the splits, planners and their checkpoints: the grid of cells
     env_root = os.environ.get("NUPLAN_DATA_ROOT")
-    synth_cache: List[Path] = []
-
-    def synth_root() -> Path:
-        if not synth_cache:
-            if args.synth_root:
-                synth_cache.append(Path(args.synth_root).expanduser().resolve())
-            elif is_synthetic_root(env_root):
-                synth_cache.append(Path(env_root).resolve())
-            else:
-                from nuplan_pidimt.nuplan.cli import DEFAULT_SYNTH_SEED, synthetic_benchmark
-
-                synth_cache.append(synthetic_benchmark(DEFAULT_SYNTH_SEED))
-        return synth_cache[0]
-
+    synth_root = _synth_root_resolver(args.synth_root, env_root)
     real_data = bool(args.data_root) or (bool(env_root) and not is_synthetic_root(env_root))
-    try:
-        split_names = args.splits or (list(REAL_SPLITS) if real_data and not args.synth_root
-                                      else synthetic_splits(synth_root()))
-        splits = [resolve_split(n, args, synth_root) for n in split_names]
-    except TableError as exc:
-        print(f"pidimt table: {exc}", file=sys.stderr)
-        return 2
     user_extra = list(extra)
     if args.worker:
         extra = [f"worker={args.worker}"] + extra
     planners = args.planners or default_planners()
     subset = [o for o in extra if o.lstrip("+").startswith("scenario_filter.")]
-
-    checkpoints: Dict[str, Dict[str, str]] = {}
-    for p in planners:
-        try:
-            path = planner_checkpoint(p, extra)
-        except (FileNotFoundError, ImportError) as exc:
-            if args.collect_only:
-                continue
-            print(f"pidimt table: planner {p}: {exc}", file=sys.stderr)
-            return 2
-        if path is not None:
-            checkpoints[p] = {"path": str(path), "sha256": sha256_file(path)}
+    try:
+        split_names = args.splits or (list(REAL_SPLITS) if real_data and not args.synth_root
+                                      else synthetic_splits(synth_root()))
+        splits = [resolve_split(n, args, synth_root) for n in split_names]
+        checkpoints = _planner_checkpoints(planners, extra, args.collect_only)
+    except TableError as exc:
+        print(f"pidimt table: {exc}", file=sys.stderr)
+        return 2
     cells = [Cell(s, m, p, list(extra), checkpoints.get(p, {}).get("sha256"))
              for s in splits for m in modes for p in planners]
     out = args.out.expanduser().resolve()
@@ -664,29 +710,13 @@ def main(argv: Optional[Sequence[str]] = None, runner: Callable[..., int] = run_
             env = " ".join(f"{k}={v}" for k, v in sorted(c.split.env.items()))
             print(f"{env} nuplan run_simulation " + " ".join(_shell_quote(o) for o in c.overrides(out)))
         return 0
+    # 3. run (or collect) every cell
     out.mkdir(parents=True, exist_ok=True)
-    env = {} if os.environ.get("NUPLAN_EXP_ROOT") else {"NUPLAN_EXP_ROOT": str(out / "runs")}
-    records: Dict[Tuple[str, str, str], Dict[str, Any]] = {}
-    problems: List[str] = []
-    for i, c in enumerate(cells):
-        index = f"[{i + 1}/{len(cells)}]"
-        if args.collect_only:
-            record = collect_cell(c, out)
-            if record is None:
-                problems.append(f"{c.label}: no run in {c.directory(out)}")
-                continue
-        else:
-            try:
-                record = run_cell(c, out, env, runner, index)
-            except KeyboardInterrupt:
-                print(f"\npidimt table: interrupted in {c.label}; run the same command again to resume",
-                      file=sys.stderr)
-                return 130
-        records[(c.split.name, c.mode, c.planner)] = record
-        if record.get("stale"):
-            problems.append(f"{c.label}: its run was made with other settings (re-run without --collect-only)")
-        elif record.get("status") != "ok":
-            problems.append(f"{c.label}: {record.get('error') or record.get('status')}")
+    ran = _run_cells(cells, out, runner, args.collect_only)
+    if ran is None:
+        return 130
+    records, problems = ran
+    # 4. the tables, with the versions and scenario counts they were made with
     count_problems, notes = check_counts(splits, records, bool(subset), args.allow_partial)
     problems += count_problems
     versions = collect_versions(checkpoints)

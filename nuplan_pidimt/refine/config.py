@@ -6,20 +6,20 @@ two-stage controller (``simulation/controller/tracker/lqr.py``, ``motion_model/k
 ``config/simulation/ego_controller/tracker/lqr_tracker.yaml``) and the closed-loop metric YAMLs
 (``config/common/simulation_metric/{low,high}_level/*.yaml``).
 
-:func:`RefineConfig.from_dict` builds the nested dataclasses from a plain mapping (e.g. ``config/refine/default.yaml``)
-and names unknown keys; every dataclass validates itself in ``__post_init__``.
+:func:`RefineConfig.from_dict` (:class:`~nuplan_pidimt.config.SerialisationMixin`) builds the nested dataclasses
+from a plain mapping (e.g. ``config/refine/default.yaml``) and names unknown keys; every dataclass validates itself
+in ``__post_init__``.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, Dict, Mapping, Tuple
+from typing import Mapping, Tuple
 
-from nuplan_pidimt.config import dataclass_from_dict, to_plain
+from nuplan_pidimt.config import SerialisationMixin
 
 REFINE_MODES = ("refine", "refine_only")
 TIE_PREFERENCES = ("learned", "rules")
-FORECAST_MODES = ("constant_velocity", "predictions")
 
 
 def _check(condition: bool, message: str) -> None:
@@ -189,14 +189,17 @@ class ScoringConfig:
 
 
 @dataclass(frozen=True)
-class RefineConfig:
-    """The whole refiner. ``mode='refine'`` uses the learned trajectory; ``'refine_only'`` is PDM-Closed-style."""
+class RefineConfig(SerialisationMixin):
+    """The whole refiner. ``mode='refine'`` uses the learned trajectory; ``'refine_only'`` is PDM-Closed-style.
+
+    Agents are forecast at constant velocity (PDM-Closed). In the planner, ``mode`` follows the planner's mode
+    (``PiDiMTPlannerConfig.mode``: ``model_refine`` -> ``refine``, ``refine_only`` -> ``refine_only``).
+    """
 
     mode: str = "refine"
     dt_s: float = 0.1  # [s] step of proposals, simulation and output
     proposal_horizon_s: float = 4.0  # [s] simulated and scored
     output_horizon_s: float = 8.0  # [s] returned trajectory
-    forecast: str = "constant_velocity"  # constant_velocity | predictions (the model's neighbour forecasts)
     unknown_speed_limit_mps: float = 15.0  # [m/s] lanes without a limit
     emergency_brake_ttc_s: float = 2.0  # [s] brake when the best proposal hits (at fault) within this time
     emergency_decel_mps2: float = 4.0  # [m/s^2] deceleration of the emergency-brake trajectory
@@ -218,8 +221,6 @@ class RefineConfig:
                f"RefineConfig.tie_preference must be one of {TIE_PREFERENCES}, got {self.tie_preference!r}")
         _check(0.0 <= self.tie_tolerance < 1.0,
                f"RefineConfig.tie_tolerance must be in [0, 1), got {self.tie_tolerance}")
-        _check(self.forecast in FORECAST_MODES,
-               f"RefineConfig.forecast must be one of {FORECAST_MODES}, got {self.forecast!r}")
         _check(self.dt_s > 0, f"RefineConfig.dt_s must be > 0, got {self.dt_s}")
         _check(abs(self.tracker.discretization_time_s - self.dt_s) < 1e-9,
                f"RefineConfig.dt_s={self.dt_s} must equal tracker.discretization_time_s="
@@ -245,15 +246,6 @@ class RefineConfig:
     def output_steps(self) -> int:
         """Output steps after the current state (80 for 8 s at 0.1 s)."""
         return int(round(self.output_horizon_s / self.dt_s))
-
-    def to_dict(self) -> Dict[str, Any]:
-        """Plain nested dict (YAML-safe); inverse of :meth:`from_dict`."""
-        return to_plain(self)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> "RefineConfig":
-        """Build from a nested mapping; unknown keys raise a ValueError naming them."""
-        return dataclass_from_dict(cls, d)
 
 
 def load_refine_config(path: str) -> RefineConfig:

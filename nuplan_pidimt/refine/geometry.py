@@ -1,4 +1,5 @@
-"""Geometry helpers of the refiner: angle wrapping, oriented boxes, and an arc-length parametrised path.
+"""Geometry helpers of the refiner: oriented boxes and an arc-length parametrised path (built on
+:mod:`nuplan_pidimt.geometry.planar`, which holds the angle wrapping and polyline helpers).
 
 Shape glossary: P path points, M query points.
 """
@@ -9,10 +10,7 @@ from typing import Tuple
 import numpy as np
 import shapely
 
-
-def wrap_angle(angle: np.ndarray) -> np.ndarray:
-    """Wrap to [-pi, pi)."""
-    return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
+from nuplan_pidimt.geometry.planar import arc_lengths, distinct_mask, segment_headings, step_stations, wrap_angle
 
 
 def box_corners(x: np.ndarray, y: np.ndarray, heading: np.ndarray, length: np.ndarray,
@@ -56,20 +54,17 @@ class Path:
         xy = np.asarray(xy, dtype=np.float64)
         if xy.ndim != 2 or xy.shape[1] != 2 or len(xy) < 2:
             raise ValueError(f"Path needs [P>=2, 2] points, got {xy.shape}")
-        step = np.linalg.norm(np.diff(xy, axis=0), axis=1)
-        keep = np.concatenate([[True], step > 1e-6])
+        keep = distinct_mask(xy, 1e-6)
         if heading is not None:
             heading = np.asarray(heading, dtype=np.float64)[keep]
         xy = xy[keep]
         if len(xy) < 2:
             raise ValueError("Path has fewer than 2 distinct points")
-        seg = np.diff(xy, axis=0)  # [P-1, 2]
         if heading is None:
-            seg_heading = np.arctan2(seg[:, 1], seg[:, 0])
-            heading = np.concatenate([seg_heading, seg_heading[-1:]])
+            heading = segment_headings(xy)
         self.xy = xy
         self.heading = np.unwrap(heading)  # unwrapped for interpolation
-        self.s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(seg, axis=1))])  # [P]
+        self.s = arc_lengths(xy)  # [P]
 
     @property
     def length_m(self) -> float:
@@ -99,8 +94,7 @@ class Path:
 
     def resampled(self, resolution_m: float) -> "Path":
         """Path with stations every ``resolution_m`` (the end point kept)."""
-        n = max(int(np.ceil(self.length_m / resolution_m)), 1)
-        s = np.linspace(0.0, self.length_m, n + 1)
+        s = step_stations(self.length_m, resolution_m)
         st = self.interpolate(s)
         return Path(st[:, :2], np.interp(s, self.s, self.heading))
 

@@ -12,8 +12,9 @@ from typing import Dict, Optional
 import numpy as np
 import shapely
 
+from nuplan_pidimt.geometry.planar import arc_lengths, distinct_mask, wrap_angle
 from nuplan_pidimt.refine.config import RefineConfig
-from nuplan_pidimt.refine.geometry import Path, box_corners, rear_axle_to_center, wrap_angle
+from nuplan_pidimt.refine.geometry import Path, box_corners, rear_axle_to_center
 from nuplan_pidimt.refine.observation.forecast import forecast_agents
 from nuplan_pidimt.refine.observation.occupancy import Occupancy
 from nuplan_pidimt.refine.proposal.proposals import ProposalSet, build_proposals
@@ -66,8 +67,8 @@ def emergency_brake_states(path: Path, v0_mps: float, steps: int, dt_s: float, d
 def _speed_limit_at(inputs: RefineInputs, s_m: float, unknown_mps: float) -> float:
     """Speed limit [m/s] of the centerline station at arc length ``s_m`` (``unknown_mps`` where NaN)."""
     xy = inputs.centerline[:, :2]
-    distinct = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6])  # as Path keeps them
-    stations = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy[distinct], axis=0), axis=1))])
+    distinct = distinct_mask(xy, 1e-6)  # as Path keeps them
+    stations = arc_lengths(xy[distinct])
     limits = inputs.centerline_speed_limits_mps[distinct]
     k = int(np.clip(np.searchsorted(stations, s_m, side="right") - 1, 0, len(limits) - 1))
     return float(limits[k]) if np.isfinite(limits[k]) else unknown_mps
@@ -108,7 +109,7 @@ def refine(inputs: RefineInputs, cfg: Optional[RefineConfig] = None) -> RefineRe
     lap("centerline")
 
     # 2. forecasts and occupancy over the output horizon
-    forecast = forecast_agents(inputs.agents, cfg.output_steps, cfg.dt_s, cfg.forecast)
+    forecast = forecast_agents(inputs.agents, cfg.output_steps, cfg.dt_s)
     cx, cy = rear_axle_to_center(ego[EgoIndex.X], ego[EgoIndex.Y], ego[EgoIndex.HEADING], dims.rear_axle_to_center_m)
     ego_poly = shapely.polygons(box_corners(cx, cy, ego[EgoIndex.HEADING], dims.length_m, dims.width_m))
     occupancy = Occupancy(forecast, inputs.red_light_polygons, ego_polygon_now=ego_poly)

@@ -421,78 +421,112 @@ def is_dense_log(seed: int, split: str, index: int, fraction: float) -> bool:
     return log_has(seed, split, index, fraction, "dense")
 
 
+def _log_config_for(seed: int, split: str, index: int, log_config: LogConfig, dense_traffic: float,
+                    road_works: float) -> LogConfig:
+    """``log_config`` of log ``index`` of ``split``, with dense traffic and road works where the log gets them."""
+    cfg = log_config
+    if is_dense_log(seed, split, index, dense_traffic):
+        cfg = replace(cfg, dense=log_config.dense or DenseTraffic())
+    if log_has(seed, split, index, road_works, "road_works"):
+        cfg = replace(cfg, road_works=log_config.road_works or RoadWorks())
+    return cfg
+
+
+class _SplitQuota:
+    """The scenarios chosen for one split so far: ``ceil(size / 14)`` per type at most, one per type and log (with
+    no ``size``, every tag of every log is kept), and how often a log aimed at a type missed it."""
+
+    def __init__(self, split: str, size: Optional[int]) -> None:
+        self.size = size
+        self.res = SplitResult(split)
+        self.quota = None if size is None else int(math.ceil(size / len(CHALLENGE_TYPES)))
+        self.counts = {t: 0 for t in CHALLENGE_TYPES}
+        self.misses: Dict[str, int] = {}
+
+    def done(self) -> bool:
+        """The split has its size, or every type its quota or too many misses."""
+        return self.size is not None and (sum(self.counts.values()) >= self.size or all(
+            self.counts[t] >= self.quota or self.misses.get(t, 0) >= MAX_FOCUS_MISSES for t in CHALLENGE_TYPES))
+
+    def open_types(self) -> List[str]:
+        """The types still short of their quota (and not given up), furthest from it first."""
+        if self.quota is None:
+            return []
+        return sorted((t for t in CHALLENGE_TYPES if self.counts[t] < self.quota
+                       and self.misses.get(t, 0) < MAX_FOCUS_MISSES),
+                      key=lambda t: (self.counts[t], CHALLENGE_TYPES.index(t)))
+
+    def choose(self, focus: Optional[str], tags) -> list:
+        """Count one simulated log (and a miss when it has no tag of its ``focus``) and choose its tags that the
+        split still takes."""
+        self.res.logs_simulated += 1
+        if focus is not None and not any(t.type == focus for t in tags):
+            self.misses[focus] = self.misses.get(focus, 0) + 1
+        chosen = []
+        per_log_type: Dict[str, int] = {}
+        for tag in tags:
+            if tag.type not in self.counts:
+                continue
+            if self.quota is not None:
+                if self.done() or self.counts[tag.type] >= self.quota or per_log_type.get(tag.type, 0) >= 1:
+                    continue
+            self.counts[tag.type] += 1
+            per_log_type[tag.type] = per_log_type.get(tag.type, 0) + 1
+            chosen.append(tag)
+        return chosen
+
+    def keep(self, log_name: str, cfg: LogConfig, chosen: list) -> None:
+        """Add a kept log (simulated with ``cfg``) and its ``chosen`` tags to the split."""
+        res = self.res
+        res.logs.append(log_name)
+        if cfg.dense is not None:
+            res.dense_logs.append(log_name)
+        if cfg.road_works is not None:
+            res.road_works_logs.append(log_name)
+        for tag in chosen:
+            res.scenarios.append((log_name, make_token(log_name, "lidar_pc", tag.frame).hex(), tag.type))
+
+
 def _fill_split(split: str, size: Optional[int], num_logs: Optional[int], seed: int, maps, out: "_OutputDir",
                 split_rel: str, log_config: LogConfig, max_logs: int, log_offset: int, pool,
                 map_base: int = 0, dense_traffic: float = 0.0, road_works: float = 0.0) -> SplitResult:
     """Simulate logs for one split into ``<out>/<split_rel>`` and keep those that contribute scenarios (on
     ``maps``, which are the workers' maps ``map_base ..``); a fraction ``dense_traffic`` of them with dense
     traffic."""
-    res = SplitResult(split)
-    quota = None if size is None else int(math.ceil(size / len(CHALLENGE_TYPES)))
-    counts = {t: 0 for t in CHALLENGE_TYPES}
-    misses: Dict[str, int] = {}
+    quota = _SplitQuota(split, size)
     budget = num_logs if num_logs is not None else max_logs
-
-    def done() -> bool:
-        return size is not None and (sum(counts.values()) >= size or all(
-            counts[t] >= quota or misses.get(t, 0) >= MAX_FOCUS_MISSES for t in CHALLENGE_TYPES))
-
     i = 0
-    while i < budget and not done():
+    while i < budget and not quota.done():
         batch = list(range(i, min(budget, i + FOCUS_BATCH)))
         i = batch[-1] + 1
-        # aim each log at one of the types furthest from their quota
-        open_types = [] if quota is None else sorted(
-            (t for t in CHALLENGE_TYPES if counts[t] < quota and misses.get(t, 0) < MAX_FOCUS_MISSES),
-            key=lambda t: (counts[t], CHALLENGE_TYPES.index(t)))
+        # 1. aim each log at one of the types furthest from their quota
+        open_types = quota.open_types()
         jobs = []
         for k, li in enumerate(batch):
             log_name = f"synth_{split}_s{seed}_{li:04d}"
             focus = open_types[k % len(open_types)] if open_types else None
-            cfg = log_config
-            if is_dense_log(seed, split, li, dense_traffic):
-                cfg = replace(cfg, dense=log_config.dense or DenseTraffic())
-            if log_has(seed, split, li, road_works, "road_works"):
-                cfg = replace(cfg, road_works=log_config.road_works or RoadWorks())
+            cfg = _log_config_for(seed, split, li, log_config, dense_traffic, road_works)
             jobs.append((map_base + (li + log_offset) % len(maps), log_name, derive_seed(seed, split, li),
                          START_TIMESTAMP_US + (log_offset + li) * 3_600_000_000, focus,
                          out.path(f"{split_rel}/{log_name}.db.part"), cfg))
+        # 2. simulate the batch (the workers write each log to <name>.db.part)
         out.claim([f"{split_rel}/{j[1]}{ext}" for j in jobs for ext in (".db.part", ".db")])
         outputs = list(pool.map(_simulate_and_write, jobs)) if pool is not None else \
             [_simulate_and_write(j) for j in jobs]
+        # 3. keep (rename to <name>.db) the logs that contribute scenarios, delete the others
         kept = []
         for job, (log_name, tags) in zip(jobs, outputs):
-            focus, part = job[4], job[5]
-            res.logs_simulated += 1
-            if focus is not None and not any(t.type == focus for t in tags):
-                misses[focus] = misses.get(focus, 0) + 1
-            chosen = []
-            per_log_type: Dict[str, int] = {}
-            for tag in tags:
-                if tag.type not in counts:
-                    continue
-                if quota is not None:
-                    if done() or counts[tag.type] >= quota or per_log_type.get(tag.type, 0) >= 1:
-                        continue
-                counts[tag.type] += 1
-                per_log_type[tag.type] = per_log_type.get(tag.type, 0) + 1
-                chosen.append(tag)
+            chosen = quota.choose(job[4], tags)
             del out.files[f"{split_rel}/{log_name}.db.part"]
             if not chosen:
-                os.remove(part)
+                os.remove(job[5])
                 del out.files[f"{split_rel}/{log_name}.db"]
                 continue
-            os.replace(part, out.path(f"{split_rel}/{log_name}.db"))
+            os.replace(job[5], out.path(f"{split_rel}/{log_name}.db"))
             kept.append(f"{split_rel}/{log_name}.db")
-            res.logs.append(log_name)
-            if job[6].dense is not None:
-                res.dense_logs.append(log_name)
-            if job[6].road_works is not None:
-                res.road_works_logs.append(log_name)
-            for tag in chosen:
-                res.scenarios.append((log_name, make_token(log_name, "lidar_pc", tag.frame).hex(), tag.type))
+            quota.keep(log_name, job[6], chosen)
         out.done(kept)
-    return res
+    return quota.res
 
 
 def splits_to_write(split_sizes: Optional[Dict[str, int]] = None) -> List[str]:
@@ -541,8 +575,57 @@ def generate_benchmark(out_dir: str, seed: int = 0, split_sizes: Optional[Dict[s
         (unless ``force``), when it would have to overwrite one (even with ``force``), or is not writable.
     """
     from nuplan_pidimt.synth.maps.families import DEFAULT_FAMILIES, GEN_FAMILIES, check_families
+    # 1. the arguments
     sizes = dict(DEFAULT_SPLIT_SIZES if split_sizes is None else split_sizes)
     to_write = splits_to_write(sizes)
+    _check_benchmark_arguments(seed, logs, dense_traffic, road_works)
+    dense_traffic, road_works = float(dense_traffic), float(road_works)
+    fams = check_families(DEFAULT_FAMILIES if families is None else families, held_out=False)
+    gen_fams = check_families(GEN_FAMILIES if gen_families is None else gen_families, held_out=True)
+    with_gen = GEN_SPLIT in to_write
+    cfg = log_config or LogConfig()
+    # 2. the output folder: files not ours are refused before anything is written
+    out = _OutputDir(out_dir)
+    out.load()
+    if not force:
+        foreign = out.foreign(FOREIGN_LIMIT)
+        if foreign:
+            raise OutputDirError(_foreign_message(out, foreign))
+    # 3. the towns; nothing in the way of what will be written; the earlier run's files (and nothing else) removed
+    maps = _build_maps(seed, fams)
+    gen_maps = _build_gen_maps(seed, gen_fams) if with_gen else []
+    _refuse_conflicts(out, to_write, seed, maps, gen_maps if with_gen else None, write_map_files)
+    try:
+        os.makedirs(out_dir, exist_ok=True)
+        out.flush()  # also shows that the folder is writable, before anything is removed
+    except OSError as err:
+        raise OutputDirError(f"cannot write to {out_dir}: {err.strerror or err}") from None
+    out.remove_own(keep_under=None if write_map_files else "maps")  # the earlier run's files, and nothing else
+    # 4. the maps roots and folders
+    if write_map_files:
+        _write_maps(out, "maps", maps)
+    if with_gen and write_map_files:
+        _write_maps(out, GEN_MAPS_SUBDIR, gen_maps)
+    out.claim(dirs=["nuplan-v1.1/sensor_blobs", "config/scenario_filter", "config/scenario_builder"])
+    # 5. the splits' logs and configs, simulated by a pool of workers
+    results: Dict[str, SplitResult] = {}
+    pool = _worker_pool(list(maps) + list(gen_maps), workers)
+    try:
+        _run_splits(out, to_write, sizes, logs, seed, maps, cfg, max_logs_per_split, pool, results, gen_maps,
+                    dense_traffic, road_works)
+    finally:
+        if pool is not None:
+            pool.shutdown()
+    # 6. the summary
+    extras = _summary_extras(fams, gen_fams if with_gen else None, maps, gen_maps, results, dense_traffic,
+                             road_works)
+    _write_summary(out, seed, results, extras)
+    out.flush(complete=True)
+    return results
+
+
+def _check_benchmark_arguments(seed: int, logs: Optional[int], dense_traffic: float, road_works: float) -> None:
+    """:raises ValueError: on a seed that is not an integer >= 0, ``logs`` < 1 or a fraction outside [0, 1]."""
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     if logs is not None and logs < 1:
@@ -550,25 +633,17 @@ def generate_benchmark(out_dir: str, seed: int = 0, split_sizes: Optional[Dict[s
     for name, value in (("dense_traffic", dense_traffic), ("road_works", road_works)):
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not 0.0 <= float(value) <= 1.0:
             raise ValueError(f"{name} must be a fraction in [0, 1], got {value!r}")
-    dense_traffic, road_works = float(dense_traffic), float(road_works)
-    fams = check_families(DEFAULT_FAMILIES if families is None else families, held_out=False)
-    gen_fams = check_families(GEN_FAMILIES if gen_families is None else gen_families, held_out=True)
-    with_gen = GEN_SPLIT in to_write
-    cfg = log_config or LogConfig()
 
-    out = _OutputDir(out_dir)
-    out.load()
-    if not force:
-        foreign = out.foreign(FOREIGN_LIMIT)
-        if foreign:
-            raise OutputDirError(_foreign_message(out, foreign))
-    maps = _build_maps(seed, fams)
-    gen_maps = _build_gen_maps(seed, gen_fams) if with_gen else []
+
+def _refuse_conflicts(out: _OutputDir, to_write: Sequence[str], seed: int, maps, gen_maps,
+                      write_map_files: bool) -> None:
+    """:raises OutputDirError: when a file not ours sits where the benchmark (its configs, summary, maps roots -
+    the gen one unless ``gen_maps`` is None - and log DBs) would be written."""
     planned = [f"config/{sub}/synth_{split}.yaml" for split in to_write
                for sub in ("scenario_filter", "scenario_builder")] + ["benchmark.json"]
     if write_map_files:
         planned += _map_files("maps", maps)
-    if with_gen and write_map_files:
+    if gen_maps is not None and write_map_files:
         planned += _map_files(GEN_MAPS_SUBDIR, gen_maps)
     split_dirs = [f"{DATA_SUBDIR.replace(os.sep, '/')}/{split}" for split in to_write]
     conflicts = out.conflicts(
@@ -576,43 +651,36 @@ def generate_benchmark(out_dir: str, seed: int = 0, split_sizes: Optional[Dict[s
         [(d, re.compile(rf"synth_{split}_s{seed}_\d{{4,}}\.db(\.part)?(\.tmp)?(-journal)?"))
          for d, split in zip(split_dirs, to_write)])
     if conflicts:
-        raise OutputDirError(f"refusing to write into {out_dir}: it would overwrite (or write through) "
+        raise OutputDirError(f"refusing to write into {out.root}: it would overwrite (or write through) "
                              f"{_show(conflicts)}, which pidimt synth did not write (not listed in its "
                              f"{MANIFEST_NAME}, or changed since). Move them away or choose another output "
                              "folder (--force never overwrites such files).")
-    try:
-        os.makedirs(out_dir, exist_ok=True)
-        out.flush()  # also shows that the folder is writable, before anything is removed
-    except OSError as err:
-        raise OutputDirError(f"cannot write to {out_dir}: {err.strerror or err}") from None
-    out.remove_own(keep_under=None if write_map_files else "maps")  # the earlier run's files, and nothing else
 
-    if write_map_files:
-        _write_maps(out, "maps", maps)
-    if with_gen and write_map_files:
-        _write_maps(out, GEN_MAPS_SUBDIR, gen_maps)
-    out.claim(dirs=["nuplan-v1.1/sensor_blobs", "config/scenario_filter", "config/scenario_builder"])
-    results: Dict[str, SplitResult] = {}
-    all_maps = list(maps) + list(gen_maps)
+
+def _worker_pool(all_maps: list, workers: Optional[int]):
+    """A pool of ``workers`` processes (default: up to 2 of the CPUs) holding ``all_maps``; None for one worker
+    (the maps are then this process's)."""
     n_workers = min(2, os.cpu_count() or 1) if workers is None else int(workers)
-    pool = None
     if n_workers > 1:
         import multiprocessing
         from concurrent.futures import ProcessPoolExecutor
         ctx = multiprocessing.get_context("fork") if hasattr(os, "fork") else multiprocessing.get_context()
-        pool = ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker, initargs=(all_maps,))
-    else:
-        _init_worker(all_maps)
-    try:
-        _run_splits(out, to_write, sizes, logs, seed, maps, cfg, max_logs_per_split, pool, results, gen_maps,
-                    dense_traffic, road_works)
-    finally:
-        if pool is not None:
-            pool.shutdown()
+        return ProcessPoolExecutor(n_workers, mp_context=ctx, initializer=_init_worker, initargs=(all_maps,))
+    _init_worker(all_maps)
+    return None
+
+
+def _summary_extras(fams: Sequence[str], gen_fams: Optional[Sequence[str]], maps, gen_maps,
+                    results: Dict[str, SplitResult], dense_traffic: float, road_works: float
+                    ) -> Optional[Dict[str, object]]:
+    """What ``benchmark.json`` holds beyond the default benchmark's keys: the families and their towns (when not
+    the default ones, or with the gen split: ``gen_fams`` not None), the dense-traffic and road-works logs (when
+    asked for); None when nothing (the default file stays as it was)."""
+    from nuplan_pidimt.synth.maps.families import DEFAULT_FAMILIES
     families_info = None
-    if fams != DEFAULT_FAMILIES or with_gen:
+    if fams != DEFAULT_FAMILIES or gen_fams is not None:
         families_info = {"families": list(fams), "maps": {"train": {m.location: _family_of(m, fams) for m in maps}}}
-        if with_gen:
+        if gen_fams is not None:
             families_info["gen_families"] = list(gen_fams)
             families_info["maps"]["gen"] = {m.location: _family_of(m, gen_fams) for m in gen_maps}
     if dense_traffic > 0.0:  # absent otherwise (the default file stays as it was)
@@ -623,9 +691,7 @@ def generate_benchmark(out_dir: str, seed: int = 0, split_sizes: Optional[Dict[s
         families_info = dict(families_info or {})
         families_info["road_works"] = {"fraction": road_works,
                                        "logs": {name: r.road_works_logs for name, r in results.items()}}
-    _write_summary(out, seed, results, families_info)
-    out.flush(complete=True)
-    return results
+    return families_info
 
 
 def _foreign_message(out: _OutputDir, foreign: List[str]) -> str:

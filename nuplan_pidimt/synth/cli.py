@@ -28,7 +28,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Tuple
 
 from nuplan_pidimt.synth.benchmark import (ALL_SPLITS, DEFAULT_SPLIT_SIZES, GEN_SPLIT, MANIFEST_NAME, OutputDirError,
                                            generate_benchmark, splits_to_write)
@@ -60,7 +60,7 @@ def parse_split_sizes(text: str) -> Dict[str, int]:
     return out
 
 
-def main(argv: Optional[List[str]] = None) -> int:
+def _parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="pidimt synth", description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, help="output folder (NUPLAN_DATA_ROOT; maps in OUT/maps)")
     parser.add_argument("--seed", type=int, default=0, help="benchmark seed (same seed -> same bytes)")
@@ -88,28 +88,61 @@ def main(argv: Optional[List[str]] = None) -> int:
                         help="write although OUT holds files pidimt synth did not write: they are left as they "
                              "are (one where pidimt synth has to write is refused all the same); only its own "
                              f"earlier output (listed in OUT/{MANIFEST_NAME}) is replaced")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def _checked_arguments(args: argparse.Namespace) -> Tuple[Optional[Dict[str, int]], Tuple[str, ...], Tuple[str, ...]]:
+    """(split sizes or None, families, gen families) of the parsed ``args``.
+
+    :raises ValueError: naming the flag whose value is bad.
+    """
+    if args.seed < 0:
+        raise ValueError(f"--seed must be >= 0, got {args.seed}")
+    sizes = parse_split_sizes(args.split_sizes) if args.split_sizes else None
+    if args.logs is not None and args.logs < 1:
+        raise ValueError(f"--logs must be >= 1, got {args.logs}")
+    if args.gen_size is not None:
+        if args.gen_size < 0:
+            raise ValueError(f"--gen-size must be >= 0, got {args.gen_size}")
+        sizes = dict(DEFAULT_SPLIT_SIZES if sizes is None else sizes)
+        sizes[GEN_SPLIT] = args.gen_size
+    for flag, value in (("--dense-traffic", args.dense_traffic), ("--road-works", args.road_works)):
+        if not 0.0 <= value <= 1.0:
+            raise ValueError(f"{flag} must be a fraction in [0, 1], got {value}")
+    families = check_families([f.strip() for f in args.families.split(",") if f.strip()], held_out=False)
+    gen_families = check_families([f.strip() for f in args.gen_families.split(",") if f.strip()],
+                                  held_out=True)
     try:
-        if args.seed < 0:
-            raise ValueError(f"--seed must be >= 0, got {args.seed}")
-        sizes = parse_split_sizes(args.split_sizes) if args.split_sizes else None
-        if args.logs is not None and args.logs < 1:
-            raise ValueError(f"--logs must be >= 1, got {args.logs}")
-        if args.gen_size is not None:
-            if args.gen_size < 0:
-                raise ValueError(f"--gen-size must be >= 0, got {args.gen_size}")
-            sizes = dict(DEFAULT_SPLIT_SIZES if sizes is None else sizes)
-            sizes[GEN_SPLIT] = args.gen_size
-        for flag, value in (("--dense-traffic", args.dense_traffic), ("--road-works", args.road_works)):
-            if not 0.0 <= value <= 1.0:
-                raise ValueError(f"{flag} must be a fraction in [0, 1], got {value}")
-        families = check_families([f.strip() for f in args.families.split(",") if f.strip()], held_out=False)
-        gen_families = check_families([f.strip() for f in args.gen_families.split(",") if f.strip()],
-                                      held_out=True)
-        try:
-            splits_to_write(sizes)
-        except ValueError as err:
-            raise ValueError(f"--split-sizes: {err}") from None
+        splits_to_write(sizes)
+    except ValueError as err:
+        raise ValueError(f"--split-sizes: {err}") from None
+    return sizes, families, gen_families
+
+
+def _report(args: argparse.Namespace, results, dt: float) -> int:
+    """Print what each split got; exit code 1 when a split got no scenario, else 0."""
+    empty = []
+    for name, res in results.items():
+        counts = res.counts()
+        covered = sum(1 for c in counts.values() if c > 0)
+        dense = f", {len(res.dense_logs)} with dense traffic" if args.dense_traffic > 0 else ""
+        dense += f", {len(res.road_works_logs)} with road works" if args.road_works > 0 else ""
+        print(f"{name}: {len(res.scenarios)} scenarios from {len(res.logs)} logs "
+              f"({res.logs_simulated} simulated{dense}), {covered}/{len(counts)} types")
+        if not res.scenarios:
+            empty.append(name)
+    if empty:
+        print(f"pidimt synth: failed: no scenario in split {', '.join(empty)} (its scenario filter selects "
+              "nothing); simulate more logs (--logs) or ask for other sizes", file=sys.stderr)
+        return 1
+    print(f"wrote {args.out} in {dt:.1f} s")
+    return 0
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        sizes, families, gen_families = _checked_arguments(args)
     except ValueError as err:
         print(f"pidimt synth: {err}", file=sys.stderr)
         return 2
@@ -128,23 +161,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         print(f"pidimt synth: interrupted; {args.out} holds a partial output (rerun the same command to replace "
               "it)", file=sys.stderr)
         return 130
-    dt = time.perf_counter() - t0
-    empty = []
-    for name, res in results.items():
-        counts = res.counts()
-        covered = sum(1 for c in counts.values() if c > 0)
-        dense = f", {len(res.dense_logs)} with dense traffic" if args.dense_traffic > 0 else ""
-        dense += f", {len(res.road_works_logs)} with road works" if args.road_works > 0 else ""
-        print(f"{name}: {len(res.scenarios)} scenarios from {len(res.logs)} logs "
-              f"({res.logs_simulated} simulated{dense}), {covered}/{len(counts)} types")
-        if not res.scenarios:
-            empty.append(name)
-    if empty:
-        print(f"pidimt synth: failed: no scenario in split {', '.join(empty)} (its scenario filter selects "
-              "nothing); simulate more logs (--logs) or ask for other sizes", file=sys.stderr)
-        return 1
-    print(f"wrote {args.out} in {dt:.1f} s")
-    return 0
+    return _report(args, results, time.perf_counter() - t0)
 
 
 if __name__ == "__main__":

@@ -4,7 +4,7 @@ A log is described by plain arrays (:class:`LogData`) and written with the stand
 Every table of ``nuplan/database/nuplan_db_orm`` is created (camera and image stay empty), so both the
 scenario builder's raw SQL queries and the ORM (``NuPlanDB``) read the file.
 
-Conventions the devkit relies on (see ``shared/docs/DEVKIT.md``):
+Conventions the devkit (v1.2.2) relies on:
 
 * tokens are 8-byte BLOBs (:func:`make_token`), a function of (log name, table, row index): the same log
   name gives the same tokens, rows of a table never collide and different logs do not in practice;
@@ -317,6 +317,11 @@ class LogData:
         n = self.num_frames
         if n < 2:
             raise ValueError(f"log {self.log_name}: needs >= 2 frames, got {n}")
+        self._validate_scenes(n)
+        self._validate_frame_refs(n)
+
+    def _validate_scenes(self, n: int) -> None:
+        """The scenes cover the ``n`` frames without overlap; their goal frames lie inside."""
         if not self.scenes:
             raise ValueError(f"log {self.log_name}: needs >= 1 scene")
         covered = np.zeros(n, dtype=bool)
@@ -332,6 +337,9 @@ class LogData:
                                  f"outside [0, {n})")
         if not covered.all():
             raise ValueError(f"log {self.log_name}: frame {int(np.argmin(covered))} belongs to no scene")
+
+    def _validate_frame_refs(self, n: int) -> None:
+        """Tags, light states and tracks refer to frames (and tracks) that exist."""
         for tag in self.tags:
             if not 0 <= tag.frame < n:
                 raise ValueError(f"log {self.log_name}: tag {tag.type} frame {tag.frame} outside [0, {n})")

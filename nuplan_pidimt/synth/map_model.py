@@ -51,6 +51,8 @@ import numpy as np
 from shapely.geometry import LineString, Polygon
 from shapely.ops import unary_union
 
+from nuplan_pidimt.geometry.planar import polyline_length_m
+
 # The four nuPlan cities; the devkit hard-codes this set (gpkg_mapsdb.MAP_LOCATIONS).
 LOCATIONS = ("sg-one-north", "us-ma-boston", "us-nv-las-vegas-strip", "us-pa-pittsburgh-hazelwood")
 
@@ -85,10 +87,6 @@ TURN_LEFT = "left"
 TURN_RIGHT = "right"
 TURN_UTURN = "uturn"
 TURN_TYPES = (TURN_STRAIGHT, TURN_LEFT, TURN_RIGHT, TURN_UTURN)
-
-
-def _polyline_length_m(points: np.ndarray) -> float:
-    return float(np.sum(np.linalg.norm(np.diff(points, axis=0), axis=1)))
 
 
 @dataclass
@@ -130,7 +128,7 @@ class Lane:
 
     @property
     def length_m(self) -> float:
-        return _polyline_length_m(self.baseline)
+        return polyline_length_m(self.baseline)
 
     @property
     def is_connector(self) -> bool:
@@ -172,7 +170,7 @@ class LaneConnector:
 
     @property
     def length_m(self) -> float:
-        return _polyline_length_m(self.baseline)
+        return polyline_length_m(self.baseline)
 
     @property
     def is_connector(self) -> bool:

@@ -50,18 +50,16 @@ collision (the devkit's metric, :func:`ego_ttc_violations`) stays above 0.95 s d
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Dict, List
+from typing import Dict, List, Tuple
 
 import numpy as np
 from shapely.geometry import Point, Polygon
 from shapely.prepared import prep
 
+from nuplan_pidimt.synth.log_model import LogConfig, SimRecord
 from nuplan_pidimt.synth.logdb import FRAME_DT_S, LogData, TagSpec
 from nuplan_pidimt.synth.map_model import TURN_LEFT, TURN_RIGHT, TURN_STRAIGHT, SynthMap
 from nuplan_pidimt.synth.traffic.world import EGO_LENGTH_M, EGO_REAR_AXLE_TO_CENTER_M, EGO_WIDTH_M, R_PEDESTRIAN
-
-if TYPE_CHECKING:
-    from nuplan_pidimt.synth.scenarios import LogConfig, SimRecord
 
 #: The 14 scenario types of the nuPlan planning challenge.
 CHALLENGE_TYPES = (
@@ -145,7 +143,7 @@ def ego_leads(log: LogData):
     return idx, best
 
 
-def annotate_geometry(log: LogData, record: "SimRecord", m: SynthMap) -> None:
+def annotate_geometry(log: LogData, record: SimRecord, m: SynthMap) -> None:
     """Fill ``record``'s lead, crosswalk-ahead and collision arrays from the log geometry."""
     n = log.num_frames
     lead, gap = ego_leads(log)
@@ -153,12 +151,12 @@ def annotate_geometry(log: LogData, record: "SimRecord", m: SynthMap) -> None:
     record.vehicle_lead_gap[:] = gap
     e = log.ego
     front = EGO_REAR_AXLE_TO_CENTER_M + 0.5 * EGO_LENGTH_M
-    cws = [(fid, cw.polygon, prep(cw.polygon), np.array(cw.polygon.centroid.coords[0])) for fid, cw in
+    cws = [(fid, prep(cw.polygon), np.array(cw.polygon.centroid.coords[0])) for fid, cw in
            sorted(m.crosswalks.items())]
     for i in range(n):
         fx = e.x_m[i] + front * math.cos(e.yaw_rad[i])
         fy = e.y_m[i] + front * math.sin(e.yaw_rad[i])
-        for fid, poly, pp, cen in cws:
+        for fid, pp, cen in cws:
             if (cen[0] - fx) ** 2 + (cen[1] - fy) ** 2 > 40.0 ** 2:
                 continue
             hit = False
@@ -267,14 +265,9 @@ def vehicles_within(log: LogData, radius_m: float) -> np.ndarray:
     return np.sum(present & is_vehicle[:, None] & (d2 < radius_m ** 2), axis=0)
 
 
-def candidate_frames(log: LogData, record: "SimRecord", m: SynthMap) -> Dict[str, List[int]]:
-    """Scenario type -> frames where its criterion (module docstring) holds, before window checks."""
-    e = log.ego
-    n = log.num_frames
-    v = e.vx_mps
-    a = e.ax_mps2
-    hz = int(round(1.0 / FRAME_DT_S))
-    out: Dict[str, List[int]] = {t: [] for t in CHALLENGE_TYPES}
+def _junction_entries(log: LogData, record: SimRecord, m: SynthMap, out: Dict[str, List[int]]) -> None:
+    """Add the frames where the ego's front enters a left / right / signalised straight connector of an
+    intersection to ``out``."""
     light_conns = set(log.lights)
     for frame, fid in record.ego_connector_entries:
         conn = m.lane_connectors.get(fid)
@@ -286,8 +279,11 @@ def candidate_frames(log: LogData, record: "SimRecord", m: SynthMap) -> Dict[str
             out["starting_right_turn"].append(frame)
         elif conn.turn_type == TURN_STRAIGHT and fid in light_conns:
             out["starting_straight_traffic_light_intersection_traversal"].append(frame)
-    lead = record.vehicle_lead
-    gap = record.vehicle_lead_gap
+
+
+def _lead_speed_and_length(log: LogData, lead: np.ndarray) -> Tuple[np.ndarray, np.ndarray]:
+    """(N,) speed [m/s] and length [m] of the ego's lead per frame (0 where there is none)."""
+    n = log.num_frames
     track_speed = np.zeros(n)
     track_len = np.zeros(n)
     for i in range(n):
@@ -296,13 +292,38 @@ def candidate_frames(log: LogData, record: "SimRecord", m: SynthMap) -> Dict[str
             k = int(np.searchsorted(t.frames, i))
             track_speed[i] = float(np.hypot(t.vx_mps[k], t.vy_mps[k]))
             track_len[i] = t.length_m
-    # stopping_with_lead
-    for j in range(1, n):
+    return track_speed, track_len
+
+
+def _stopping_with_lead(log: LogData, record: SimRecord, hz: int) -> List[int]:
+    """First braking frame (a < -0.6 m/s^2) in the 5 s before each stop with a lead less than 15 m ahead."""
+    v = log.ego.vx_mps
+    a = log.ego.ax_mps2
+    lead = record.vehicle_lead
+    gap = record.vehicle_lead_gap
+    out = []
+    for j in range(1, log.num_frames):
         if v[j] < 0.3 <= v[j - 1] and lead[j] >= 0 and gap[j] < 15.0:
             i0 = max(0, j - 5 * hz)
             braking = np.nonzero(a[i0:j] < -0.6)[0]
             if braking.size:
-                out["stopping_with_lead"].append(i0 + int(braking[0]))
+                out.append(i0 + int(braking[0]))
+    return out
+
+
+def candidate_frames(log: LogData, record: SimRecord, m: SynthMap) -> Dict[str, List[int]]:
+    """Scenario type -> frames where its criterion (module docstring) holds, before window checks."""
+    e = log.ego
+    n = log.num_frames
+    v = e.vx_mps
+    a = e.ax_mps2
+    hz = int(round(1.0 / FRAME_DT_S))
+    out: Dict[str, List[int]] = {t: [] for t in CHALLENGE_TYPES}
+    _junction_entries(log, record, m, out)
+    lead = record.vehicle_lead
+    gap = record.vehicle_lead_gap
+    track_speed, track_len = _lead_speed_and_length(log, lead)
+    out["stopping_with_lead"].extend(_stopping_with_lead(log, record, hz))
     on_lane = np.array([int(f) in m.lanes for f in record.ego_fid])
     lane_changing = np.zeros(n, dtype=bool)
     for f in record.ego_lane_change_frames:
@@ -348,7 +369,7 @@ def valid_tag_frames(log: LogData, num_scenes: int) -> np.ndarray:
     return ok & valid_scene
 
 
-def find_tags(log: LogData, record: "SimRecord", m: SynthMap, config: "LogConfig") -> List[TagSpec]:
+def find_tags(log: LogData, record: SimRecord, m: SynthMap, config: LogConfig) -> List[TagSpec]:
     """Tags of one log: criteria frames that pass the window checks, ``tag_spacing_s`` apart per type."""
     hz = int(round(1.0 / FRAME_DT_S))
     valid = valid_tag_frames(log, config.num_scenes)

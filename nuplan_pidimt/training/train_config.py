@@ -8,7 +8,7 @@ import typing
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
 
-from nuplan_pidimt.config import ModelConfig, dataclass_from_dict, get_preset, to_plain
+from nuplan_pidimt.config import DEFAULT_TEMPERATURE, ModelConfig, SerialisationMixin, dataclass_from_dict, get_preset
 from nuplan_pidimt.training.augment import AugmentConfig
 from nuplan_pidimt.training.schedules import ScheduleConfig
 
@@ -83,7 +83,7 @@ class OptimConfig:
 
 
 @dataclass(frozen=True)
-class TrainConfig:
+class TrainConfig(SerialisationMixin):
     output_dir: str = ""
     model_preset: str = "small"
     model_overrides: Dict[str, Any] = field(default_factory=dict)  # nested ModelConfig fields
@@ -103,7 +103,8 @@ class TrainConfig:
     val_max_batches: Optional[int] = 20  # None -> the whole validation split
     val_batch_size: Optional[int] = None  # None -> data.batch_size
     val_sample_steps: int = 10  # DPM-Solver++ steps for the open-loop ADE / FDE
-    val_temperature: Optional[float] = None  # None -> the model's sampler temperature (what the planner uses)
+    # sampling temperature of the validation plans: the planner's default (hydra's null -> the same)
+    val_temperature: Optional[float] = DEFAULT_TEMPERATURE
     val_seed: int = 1234
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda | cuda:N
@@ -118,6 +119,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if not self.output_dir:
             raise ValueError("output_dir must be set")
+        if self.val_temperature is None:
+            object.__setattr__(self, "val_temperature", DEFAULT_TEMPERATURE)
         if not 0.0 <= self.ema_decay < 1.0:
             raise ValueError(f"ema_decay must be in [0, 1), got {self.ema_decay}")
         if self.epochs < 1 and self.max_steps is None:
@@ -142,13 +145,9 @@ class TrainConfig:
             d["residual_scale_depth"] = bool(self.residual_scale_depth)
         return ModelConfig.from_dict(d)
 
-    def to_dict(self) -> Dict[str, Any]:
-        """Plain nested dict (JSON/YAML-safe: tuples become lists); inverse of :meth:`from_dict`."""
-        return to_plain(self)
-
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> "TrainConfig":
-        """Build from a plain / OmegaConf mapping (:func:`nuplan_pidimt.config.dataclass_from_dict`).
+        """Build from a plain / OmegaConf mapping (:meth:`SerialisationMixin.from_dict`).
 
         Hydra's ``null`` for a section or for ``model_overrides`` means its defaults. A ValueError from a section
         (unknown key, bad value) names the section.
@@ -168,7 +167,7 @@ class TrainConfig:
             except ValueError as e:
                 raise ValueError(f"train config: {e} (in section {f.name!r})") from e
         try:
-            return dataclass_from_dict(cls, kwargs)
+            return super().from_dict(kwargs)
         except ValueError as e:
             raise ValueError(f"train config: {e}") from e
 

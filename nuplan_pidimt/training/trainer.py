@@ -35,6 +35,7 @@ requires the same cache list (else :class:`~nuplan_pidimt.checkpoint.CheckpointE
 from __future__ import annotations
 
 import copy
+import functools
 import json
 import logging
 import math
@@ -44,7 +45,7 @@ import re
 import signal
 import threading
 import time
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Set, Tuple
 
@@ -56,6 +57,7 @@ from torch.utils.data import DataLoader, DistributedSampler
 
 from nuplan_pidimt.checkpoint import Checkpoint, CheckpointError, load_checkpoint_with_state, save_checkpoint
 from nuplan_pidimt.config import ModelConfig
+from nuplan_pidimt.features.builder import collate as features_collate
 from nuplan_pidimt.training.augment import EgoPerturbation
 from nuplan_pidimt.training.ema import EMA
 from nuplan_pidimt.training.provenance import git_commit, peak_rss_mb, utc_now
@@ -97,8 +99,8 @@ class ResumableDistributedSampler(DistributedSampler):
         return max(0, self.num_samples - self.position)
 
 
-def collate(samples: List[Mapping[str, Tensor]]) -> Dict[str, Tensor]:
-    return {k: torch.stack([s[k] for s in samples]) for k in samples[0]}
+#: The loaders' collate: the features' one, keyed by the first sample (other samples' extra keys are left out).
+collate = functools.partial(features_collate, same_keys=False)
 
 
 # ----------------------------------------------------------------------------------------------------------------
@@ -233,6 +235,23 @@ def ade_fde(pred: Tensor, gt: Tensor, mask: Tensor) -> Tuple[Tensor, Tensor, Ten
 # ----------------------------------------------------------------------------------------------------------------
 # the trainer
 # ----------------------------------------------------------------------------------------------------------------
+@dataclass
+class _FitRun:
+    """The bookkeeping of one :meth:`Trainer.fit` call: metric logger, progress bar, global batch size, where the
+    wall clock stood at its start (``seg_start`` [s] of ``time.perf_counter``, ``wall_at_start`` [s] trained
+    before), the current logging window, whether it stopped early and the last step saved."""
+
+    metrics: Optional[MetricLogger]
+    bar: Any
+    global_bs: int
+    seg_start: float
+    wall_at_start: float
+    window_t: float
+    window_steps: int = 0
+    stopped_early: bool = False
+    last_saved: int = -1
+
+
 class Trainer:
     """Builds model, data, optimiser from a :class:`TrainConfig`; :meth:`fit` trains (and resumes).
 
@@ -273,6 +292,42 @@ class Trainer:
         random.seed(cfg.seed)
 
         # 2. data
+        self._setup_data()
+        model_cfg = self.model_cfg
+
+        # 3. model, normalisation statistics (fine-tuning keeps the statistics the init_from weights were trained
+        #    with: new ones would silently change what every layer sees)
+        self._setup_model(model_factory)
+
+        # 4. optimiser, schedule (paper Sec. IV: lr attenuated with depth, longer warm-up when deeper)
+        self._setup_optimizer()
+
+        # 5. augmentation and RNGs owned by the run (their states are checkpointed)
+        aug_cfg = replace(cfg.augment, future_dt_s=model_cfg.features.future_dt_s, frame=model_cfg.features.frame)
+        self.augment = EgoPerturbation(aug_cfg) if aug_cfg.enabled else None
+        gen_device = self.device if self.device.type == "cuda" else torch.device("cpu")
+        self.loss_gen = torch.Generator(device=gen_device).manual_seed(cfg.seed * 1000 + 1 + self.rank)
+        self.aug_gen = torch.Generator().manual_seed(cfg.seed * 1000 + 2 + self.rank)
+        self.loader_gen = torch.Generator().manual_seed(cfg.seed * 1000 + 3)
+
+        # 6. progress counters
+        self.step = 0
+        self.epoch = 0
+        self.batch_in_epoch = 0
+        self.wall_s = 0.0  # accumulated over resumed segments
+        self.samples_seen = 0
+        self.last_val: Dict[str, float] = {}
+        self.val_history: List[Dict[str, float]] = []
+        self.resumed_from: Optional[str] = None
+        resume_path = cfg.resume_from or (str(self.ckpt_dir / "last.pt") if cfg.resume else None)
+        if resume_path:
+            self._resume(resume_path)
+
+    # --- setup helpers -------------------------------------------------------------------------------------------
+    def _setup_data(self) -> None:
+        """The training set (one cache, or the union of several), the validation set, the sampler and the step
+        counts; ``model_cfg`` with the training cache's feature config."""
+        cfg = self.cfg
         model_cfg = cfg.model_config()
         caches = cfg.data.train_caches
         # one cache: a ShardDataset (as before); several: their union in list order (same feature config)
@@ -300,11 +355,13 @@ class Trainer:
         self.steps_per_epoch = self.sampler.num_samples // cfg.data.batch_size
         self.total_steps = int(cfg.max_steps) if cfg.max_steps is not None else cfg.epochs * self.steps_per_epoch
 
-        # 3. model, normalisation statistics (fine-tuning keeps the statistics the init_from weights were trained
-        #    with: new ones would silently change what every layer sees)
+    def _setup_model(self, model_factory: Callable[[ModelConfig], nn.Module]) -> None:
+        """The model (initial weights from torch's seeded generator, or ``init_from``'s), its normalisation
+        statistics, the EMA and the evaluation copy."""
+        cfg = self.cfg
         init_ckpt = load_checkpoint_with_state(cfg.init_from)[0] if cfg.init_from else None
         self.norm_stats = self._norm_stats(init_ckpt)
-        self.model = model_factory(model_cfg)
+        self.model = model_factory(self.model_cfg)
         self.model.set_normalization(self.norm_stats)
         if init_ckpt is not None:
             self._init_weights(init_ckpt)
@@ -316,9 +373,12 @@ class Trainer:
         for p in self.eval_model.parameters():
             p.requires_grad_(False)
 
-        # 4. optimiser, schedule (paper Sec. IV: lr attenuated with depth, longer warm-up when deeper)
-        self.peak_lr = depth_scaled_lr(cfg.schedule, model_cfg)
-        self.warmup_steps = depth_scaled_warmup(cfg.schedule, model_cfg)
+    def _setup_optimizer(self) -> None:
+        """AdamW (no weight decay on biases and norms) at the depth-scaled peak lr, its schedule, mixed
+        precision."""
+        cfg = self.cfg
+        self.peak_lr = depth_scaled_lr(cfg.schedule, self.model_cfg)
+        self.warmup_steps = depth_scaled_warmup(cfg.schedule, self.model_cfg)
         decay, no_decay = [], []
         for name, p in self.model.named_parameters():
             if p.requires_grad:
@@ -333,28 +393,6 @@ class Trainer:
         self.amp_dtype = self._amp_dtype(cfg.amp)
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype == torch.float16)
 
-        # 5. augmentation and RNGs owned by the run (their states are checkpointed)
-        aug_cfg = replace(cfg.augment, future_dt_s=model_cfg.features.future_dt_s, frame=model_cfg.features.frame)
-        self.augment = EgoPerturbation(aug_cfg) if aug_cfg.enabled else None
-        gen_device = self.device if self.device.type == "cuda" else torch.device("cpu")
-        self.loss_gen = torch.Generator(device=gen_device).manual_seed(cfg.seed * 1000 + 1 + self.rank)
-        self.aug_gen = torch.Generator().manual_seed(cfg.seed * 1000 + 2 + self.rank)
-        self.loader_gen = torch.Generator().manual_seed(cfg.seed * 1000 + 3)
-
-        # 6. progress counters
-        self.step = 0
-        self.epoch = 0
-        self.batch_in_epoch = 0
-        self.wall_s = 0.0  # accumulated over resumed segments
-        self.samples_seen = 0
-        self.last_val: Dict[str, float] = {}
-        self.val_history: List[Dict[str, float]] = []
-        self.resumed_from: Optional[str] = None
-        resume_path = cfg.resume_from or (str(self.ckpt_dir / "last.pt") if cfg.resume else None)
-        if resume_path:
-            self._resume(resume_path)
-
-    # --- setup helpers -------------------------------------------------------------------------------------------
     def _step_files(self) -> List[Tuple[int, Path]]:
         """(step, path) of the ``step_<n>.pt`` files in the checkpoint folder, by step number."""
         found = []
@@ -703,71 +741,28 @@ class Trainer:
         """Train until ``total_steps`` (or ``max_wall_s``); returns a summary (final val metrics, timings)."""
         cfg = self.cfg
         metrics = MetricLogger(self.out_dir / "logs", tensorboard=cfg.tensorboard) if self.is_main else None
-        bar = None
-        if self.is_main and cfg.progress_bar:
-            try:
-                from tqdm import tqdm
-                bar = tqdm(total=self.total_steps, initial=self.step, desc="pidimt train", unit="step",
-                           dynamic_ncols=True, mininterval=2.0)
-            except ImportError:  # pragma: no cover
-                bar = None
-        global_bs = cfg.data.batch_size * self.world
-        seg_start = time.perf_counter()
-        wall_at_start = self.wall_s
-        window_t, window_steps = time.perf_counter(), 0
-        stopped_early = False
-        last_saved = -1
+        run = _FitRun(metrics, self._progress_bar(), cfg.data.batch_size * self.world, time.perf_counter(),
+                      self.wall_s, time.perf_counter())
         self._stop_signal = None
         previous = self._install_stop_handler()
         try:
-            while self.step < self.total_steps and not stopped_early:
+            while self.step < self.total_steps and not run.stopped_early:
                 for batch in self._epoch_loader():
-                    logs = self.train_step(batch)
-                    self.batch_in_epoch += 1
-                    self.samples_seen += global_bs
-                    window_steps += 1
-                    self.wall_s = wall_at_start + (time.perf_counter() - seg_start)
-                    if self.step % cfg.log_every == 0 or self.step == self.total_steps:
-                        dt = time.perf_counter() - window_t
-                        logs["samples_per_s"] = window_steps * global_bs / max(dt, 1e-9)
-                        logs["epoch"] = self.epoch
-                        if metrics is not None:
-                            metrics.log(self.step, "train", logs)
-                        if bar is not None:
-                            bar.set_postfix(loss=f"{logs['loss']:.4f}", sps=f"{logs['samples_per_s']:.1f}",
-                                            refresh=False)
-                        window_t, window_steps = time.perf_counter(), 0
-                    if bar is not None:
-                        bar.update(1)
-                    if self.batch_in_epoch >= self.steps_per_epoch:  # epoch complete (the loader is exhausted)
-                        self.epoch += 1
-                        self.batch_in_epoch = 0
-                        if self.epoch % cfg.val_every_epochs == 0 and self.step < self.total_steps:
-                            self._log_val(metrics)
-                    if self.step % cfg.ckpt_every == 0 and self.step < self.total_steps:
-                        self.save()
-                        last_saved = self.step
-                    if cfg.max_wall_s is not None and self.wall_s >= cfg.max_wall_s:
-                        stopped_early = self.step < self.total_steps
-                    if self._stop_requested():
-                        stopped_early = True
-                        if self._stop_signal is None:  # another rank was signalled
-                            self._stop_signal = int(signal.SIGTERM)
-                    if self.step >= self.total_steps or stopped_early:
+                    if self._fit_step(batch, run):
                         break
-            if not stopped_early:
+            if not run.stopped_early:
                 self._log_val(metrics)
-            self.wall_s = wall_at_start + (time.perf_counter() - seg_start)
-            if last_saved != self.step:
+            self.wall_s = run.wall_at_start + (time.perf_counter() - run.seg_start)
+            if run.last_saved != self.step:
                 self.save()
         finally:
             self._restore_stop_handler(previous)
-            if bar is not None:
-                bar.close()
+            if run.bar is not None:
+                run.bar.close()
             if metrics is not None:
                 metrics.close()
         summary = {"steps": self.step, "total_steps": self.total_steps, "epochs": self.epoch,
-                   "wall_time_s": self.wall_s, "stopped_early": stopped_early, "val": self.last_val,
+                   "wall_time_s": self.wall_s, "stopped_early": run.stopped_early, "val": self.last_val,
                    "peak_rss_mb": peak_rss_mb(), "checkpoint": str(self.ckpt_dir / "last.pt"),
                    "signal": self._stop_signal}
         if self.is_main:
@@ -775,11 +770,69 @@ class Trainer:
             why = ""
             if self._stop_signal is not None:
                 why = f" (stopped by {signal.Signals(self._stop_signal).name}; resume=true continues)"
-            elif stopped_early:
+            elif run.stopped_early:
                 why = " (stopped at max_wall_s; resume=true continues)"
             print(f"pidimt train: step {self.step}/{self.total_steps}, wall {self.wall_s:.0f} s, "
                   f"val {self.last_val}, checkpoint {self.ckpt_dir / 'last.pt'}" + why, flush=True)
         return summary
+
+    def _progress_bar(self) -> Any:
+        """A tqdm bar on the main process when ``progress_bar`` is set (and tqdm installed), else None."""
+        if self.is_main and self.cfg.progress_bar:
+            try:
+                from tqdm import tqdm
+                return tqdm(total=self.total_steps, initial=self.step, desc="pidimt train", unit="step",
+                            dynamic_ncols=True, mininterval=2.0)
+            except ImportError:  # pragma: no cover
+                return None
+        return None
+
+    def _fit_step(self, batch: Dict[str, Tensor], run: "_FitRun") -> bool:
+        """One optimiser step of :meth:`fit` and what follows it (logs, end of epoch, checkpoint, stop checks).
+
+        :return: whether training stops here (``total_steps`` reached or stopped early).
+        """
+        cfg = self.cfg
+        logs = self.train_step(batch)
+        self.batch_in_epoch += 1
+        self.samples_seen += run.global_bs
+        run.window_steps += 1
+        self.wall_s = run.wall_at_start + (time.perf_counter() - run.seg_start)
+        if self.step % cfg.log_every == 0 or self.step == self.total_steps:
+            self._log_train(logs, run)
+        if run.bar is not None:
+            run.bar.update(1)
+        if self.batch_in_epoch >= self.steps_per_epoch:  # epoch complete (the loader is exhausted)
+            self.epoch += 1
+            self.batch_in_epoch = 0
+            if self.epoch % cfg.val_every_epochs == 0 and self.step < self.total_steps:
+                self._log_val(run.metrics)
+        if self.step % cfg.ckpt_every == 0 and self.step < self.total_steps:
+            self.save()
+            run.last_saved = self.step
+        self._check_stop(run)
+        return self.step >= self.total_steps or run.stopped_early
+
+    def _log_train(self, logs: Dict[str, Any], run: "_FitRun") -> None:
+        """Log the step's training metrics (with the throughput since the last log) and show them on the bar."""
+        dt = time.perf_counter() - run.window_t
+        logs["samples_per_s"] = run.window_steps * run.global_bs / max(dt, 1e-9)
+        logs["epoch"] = self.epoch
+        if run.metrics is not None:
+            run.metrics.log(self.step, "train", logs)
+        if run.bar is not None:
+            run.bar.set_postfix(loss=f"{logs['loss']:.4f}", sps=f"{logs['samples_per_s']:.1f}", refresh=False)
+        run.window_t, run.window_steps = time.perf_counter(), 0
+
+    def _check_stop(self, run: "_FitRun") -> None:
+        """Stop early at ``max_wall_s`` or on a stop signal (on any rank)."""
+        cfg = self.cfg
+        if cfg.max_wall_s is not None and self.wall_s >= cfg.max_wall_s:
+            run.stopped_early = self.step < self.total_steps
+        if self._stop_requested():
+            run.stopped_early = True
+            if self._stop_signal is None:  # another rank was signalled
+                self._stop_signal = int(signal.SIGTERM)
 
     # --- stopping on SIGTERM -------------------------------------------------------------------------------------
     def _install_stop_handler(self) -> Any:

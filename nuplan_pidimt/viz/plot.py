@@ -81,7 +81,7 @@ def control_main(argv: Sequence[str]) -> int:
         picked = common[:args.max_figures]
     series = []
     for name, tokens in runs:
-        for token, path in sorted(tokens.items()):
+        for _, path in sorted(tokens.items()):  # in token order
             series.append(load_series(path, name))
     out = args.out or (args.run_dirs[0] / "control")
     out.mkdir(parents=True, exist_ok=True)

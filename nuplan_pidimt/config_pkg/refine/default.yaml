@@ -1,11 +1,12 @@
-# Defaults of the PDM-style rule refinement (nuplan_pidimt.refine.config.RefineConfig). Loaded with
-# nuplan_pidimt.refine.load_refine_config; the planner config includes it. Values: PDM-Closed, State Transformer 2's
-# recipe and the nuPlan devkit v1.2.2 (two-stage controller, closed-loop metric YAMLs).
-mode: refine                  # refine (learned plan + rules) | refine_only (PDM-Closed-style baseline)
+# Defaults of the PDM-style rule refinement (nuplan_pidimt.refine.config.RefineConfig; tests check they are the
+# same). Loaded with nuplan_pidimt.refine.load_refine_config; a planner's `refine` block overrides these fields.
+# Values: PDM-Closed, State Transformer 2's recipe and the nuPlan devkit v1.2.2 (two-stage controller, closed-loop
+# metric YAMLs). Agents are forecast at constant velocity (PDM-Closed).
+mode: refine                  # refine (learned plan + rules) | refine_only (PDM-Closed-style baseline); in a planner
+                              # its mode sets it (model_refine -> refine, refine_only -> refine_only)
 dt_s: 0.1                     # [s] step of proposals, simulation and output
 proposal_horizon_s: 4.0       # [s] simulated and scored
 output_horizon_s: 8.0         # [s] returned trajectory (IDM continued past the scored horizon)
-forecast: constant_velocity   # constant_velocity | predictions (the model's neighbour predictions)
 unknown_speed_limit_mps: 15.0 # [m/s] lanes without a limit
 emergency_brake_ttc_s: 2.0    # [s] brake when the best proposal collides (at fault) within this time
 emergency_decel_mps2: 4.0     # [m/s^2] deceleration of the emergency brake

@@ -67,7 +67,7 @@ val_every_epochs: 1
 val_max_batches: 20             # null -> the whole validation split
 val_batch_size: null
 val_sample_steps: 10            # DPM-Solver++ steps for the ADE / FDE plans
-val_temperature: null           # null -> the model's sampler temperature
+val_temperature: null           # null -> the planner's default (nuplan_pidimt.config.DEFAULT_TEMPERATURE)
 val_seed: 1234
 seed: 0
 device: auto                    # auto | cpu | cuda

@@ -11,6 +11,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from nuplan_pidimt.geometry.planar import distinct_mask, wrap_angle_atan2
 from nuplan_pidimt.refine.geometry import Path
 
 
@@ -117,13 +118,13 @@ def build_centerline(graph: LaneGraph, lane_ids: Sequence[str], resolution_m: fl
     xy = np.concatenate(xy_parts)
     limits = np.concatenate(limit_parts)
     raw = Path(xy)
-    keep = np.concatenate([[True], np.linalg.norm(np.diff(xy, axis=0), axis=1) > 1e-6])
+    keep = distinct_mask(xy, 1e-6)  # the points Path keeps
     raw_s = raw.s  # stations of the kept raw points
     limits = limits[keep]
     path = raw.resampled(resolution_m)
     # segment i (raw point i -> i + 1) belongs to the lane that contributed point i + 1
     idx = np.clip(np.searchsorted(raw_s, path.s, side="right"), 0, len(limits) - 1)
-    poses = np.column_stack([path.xy, np.arctan2(np.sin(path.heading), np.cos(path.heading))])
+    poses = np.column_stack([path.xy, wrap_angle_atan2(path.heading)])
     return poses, limits[idx]
 
 
@@ -152,7 +153,7 @@ def start_lane(graph: LaneGraph, x: float, y: float, heading: float, candidates:
         s = path.project(np.array([[x, y]]))
         st = path.interpolate(s)[0]
         dist = float(np.hypot(st[0] - x, st[1] - y))
-        err = abs(float(np.arctan2(np.sin(st[2] - heading), np.cos(st[2] - heading))))
+        err = abs(float(wrap_angle_atan2(st[2] - heading)))
         cost = dist + heading_weight_m_per_rad * err
         if cost < best_cost:
             best_id, best_cost = lid, cost

@@ -9,8 +9,9 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 
+from nuplan_pidimt.geometry.planar import polyline_length_m, wrap_angle
 from nuplan_pidimt.refine.config import RefineConfig
-from nuplan_pidimt.refine.geometry import Path, wrap_angle
+from nuplan_pidimt.refine.geometry import Path
 from nuplan_pidimt.refine.observation.occupancy import Occupancy
 from nuplan_pidimt.refine.proposal.idm import PathLeadFinder, idm_rollout
 from nuplan_pidimt.refine.types import EgoIndex, ProposalKind, VehicleDims
@@ -42,7 +43,7 @@ class ProposalSet:
 def learned_path(ego_state: np.ndarray, learned_trajectory: np.ndarray, min_length_m: float) -> Path:
     """Path through the ego rear axle and the learned poses; a ray along the ego heading when it is too short."""
     xy = np.vstack([ego_state[[EgoIndex.X, EgoIndex.Y]], learned_trajectory[:, :2]])
-    length = float(np.sum(np.linalg.norm(np.diff(xy, axis=0), axis=1)))
+    length = polyline_length_m(xy)
     h = ego_state[EgoIndex.HEADING]
     if length < min_length_m:
         end = xy[0] + min_length_m * np.array([np.cos(h), np.sin(h)])

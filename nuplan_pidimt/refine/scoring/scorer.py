@@ -19,8 +19,9 @@ import numpy as np
 import shapely
 from shapely.geometry.base import BaseGeometry
 
+from nuplan_pidimt.geometry.planar import wrap_angle
 from nuplan_pidimt.refine.config import ScoringConfig
-from nuplan_pidimt.refine.geometry import Path, box_corners, rear_axle_to_center, wrap_angle
+from nuplan_pidimt.refine.geometry import Path, box_corners, rear_axle_to_center
 from nuplan_pidimt.refine.observation.occupancy import ObjectKind, Occupancy
 from nuplan_pidimt.refine.scoring.comfort import is_comfortable
 from nuplan_pidimt.refine.scoring.lanes import LaneIndex

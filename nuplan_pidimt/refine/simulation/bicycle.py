@@ -7,8 +7,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from nuplan_pidimt.geometry.planar import wrap_angle
 from nuplan_pidimt.refine.config import MotionModelConfig
-from nuplan_pidimt.refine.geometry import wrap_angle
 from nuplan_pidimt.refine.types import StateIndex
 
 

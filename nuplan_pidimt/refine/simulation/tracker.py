@@ -18,8 +18,8 @@ from typing import Tuple
 
 import numpy as np
 
+from nuplan_pidimt.geometry.planar import wrap_angle
 from nuplan_pidimt.refine.config import MotionModelConfig, TrackerConfig
-from nuplan_pidimt.refine.geometry import wrap_angle
 from nuplan_pidimt.refine.simulation.bicycle import propagate_bicycle
 from nuplan_pidimt.refine.types import EgoIndex, StateIndex
 

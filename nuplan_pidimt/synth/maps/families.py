@@ -42,9 +42,11 @@ from dataclasses import dataclass, field, replace
 from typing import Dict, List, Optional, Sequence, Set, Tuple
 
 import numpy as np
+from shapely.affinity import affine_transform
 from shapely.geometry import MultiPoint, Polygon
 from shapely.ops import unary_union
 
+from nuplan_pidimt.geometry import planar
 from nuplan_pidimt.synth import map_model as mm
 from nuplan_pidimt.synth.maps import geometry as geo
 
@@ -102,6 +104,10 @@ class TownConfig:
     stagger_offset_m: Tuple[float, float] = (55.0, 85.0)
 
     def __post_init__(self) -> None:
+        self._check_lattice_and_lanes()
+        self._check_variety()
+
+    def _check_lattice_and_lanes(self) -> None:
         if self.nx < 3 or self.ny < 3:
             raise ValueError(f"TownConfig needs nx, ny >= 3 (corners become curves), got {self.nx}x{self.ny}")
         for name in ("block_m", "lane_width_m", "median_m", "corner_radius_m", "taper_m"):
@@ -114,6 +120,8 @@ class TownConfig:
             raise ValueError("TownConfig lane counts must be >= 1")
         if self.step_m <= 0 or self.spawn_step_m <= 0:
             raise ValueError("TownConfig.step_m and spawn_step_m must be > 0")
+
+    def _check_variety(self) -> None:
         for lo, hi in self.shear_deg:
             if not 30.0 <= lo <= hi <= 150.0:
                 raise ValueError(f"TownConfig.shear_deg ranges must lie in [30, 150] deg, got {(lo, hi)}")
@@ -390,38 +398,54 @@ def mirror_to_left_hand(smap: mm.SynthMap, axis_x: float) -> None:
     """
     if smap.spawn_points:
         raise ValueError("mirror_to_left_hand: mirror before computing spawn points")
-    from shapely.affinity import affine_transform
-
-    matrix = [-1.0, 0.0, 0.0, 1.0, 2.0 * axis_x, 0.0]
-
-    def poly(g):
-        return geo.as_polygon(affine_transform(g, matrix), "mirrored polygon")
-
     for b in smap.boundaries.values():
         b.points = _mirror_xy(b.points, axis_x)
+    _mirror_lanes(smap, axis_x)
+    _mirror_connectors(smap, axis_x)
+    _mirror_areas(smap, axis_x)
+    smap.drive_on_left = True
+    smap._drivable_area_cache = None
+
+
+def _mirror_polygon(g, axis_x: float) -> Polygon:
+    """Polygon ``g`` reflected about x = ``axis_x`` [m]."""
+    return geo.as_polygon(affine_transform(g, [-1.0, 0.0, 0.0, 1.0, 2.0 * axis_x, 0.0]), "mirrored polygon")
+
+
+def _mirror_lanes(smap: mm.SynthMap, axis_x: float) -> None:
+    """Lanes (boundaries already mirrored: left and right swap) and roadblocks (lane order reversed)."""
     for lane in smap.lanes.values():
         lane.baseline = _mirror_xy(lane.baseline, axis_x)
         lane.left_boundary, lane.right_boundary = smap.boundaries[lane.right_boundary_fid].points, \
             smap.boundaries[lane.left_boundary_fid].points
         lane.left_boundary_fid, lane.right_boundary_fid = lane.right_boundary_fid, lane.left_boundary_fid
-        lane.polygon = poly(lane.polygon)
+        lane.polygon = _mirror_polygon(lane.polygon, axis_x)
     for rb in smap.roadblocks.values():
         rb.lane_fids = rb.lane_fids[::-1]
         for i, f in enumerate(rb.lane_fids):
             smap.lanes[f].lane_index = i
-        rb.polygon = poly(rb.polygon)
+        rb.polygon = _mirror_polygon(rb.polygon, axis_x)
+
+
+def _mirror_connectors(smap: mm.SynthMap, axis_x: float) -> None:
+    """Lane connectors (boundaries already mirrored: left and right swap, and so do left and right turns)."""
     swap = {mm.TURN_LEFT: mm.TURN_RIGHT, mm.TURN_RIGHT: mm.TURN_LEFT}
     for c in smap.lane_connectors.values():
         c.baseline = _mirror_xy(c.baseline, axis_x)
         c.left_boundary, c.right_boundary = smap.boundaries[c.right_boundary_fid].points, \
             smap.boundaries[c.left_boundary_fid].points
         c.left_boundary_fid, c.right_boundary_fid = c.right_boundary_fid, c.left_boundary_fid
-        c.polygon = poly(c.polygon)
+        c.polygon = _mirror_polygon(c.polygon, axis_x)
         c.turn_type = swap.get(c.turn_type, c.turn_type)
+
+
+def _mirror_areas(smap: mm.SynthMap, axis_x: float) -> None:
+    """The polygon layers besides lanes and connectors, intersection centres, crosswalk ends, walkway centre lines
+    and parking spots (headings reflected too)."""
     for layer in (smap.roadblock_connectors, smap.intersections, smap.stop_polygons, smap.crosswalks,
                   smap.walkways, smap.carpark_areas, smap.road_segments, smap.generic_drivable_areas):
         for obj in layer.values():
-            obj.polygon = poly(obj.polygon)
+            obj.polygon = _mirror_polygon(obj.polygon, axis_x)
     for i in smap.intersections.values():
         i.center_xy = (2.0 * axis_x - i.center_xy[0], i.center_xy[1])
     for cw in smap.crosswalks.values():
@@ -433,158 +457,218 @@ def mirror_to_left_hand(smap: mm.SynthMap, axis_x: float) -> None:
     for cp in smap.carpark_areas.values():
         if len(cp.parking_spots):
             spots = _mirror_xy(cp.parking_spots, axis_x)
-            spots[:, 2] = [geo.wrap_angle(math.pi - h) for h in cp.parking_spots[:, 2]]
+            spots[:, 2] = [planar.wrap_angle_float(math.pi - h) for h in cp.parking_spots[:, 2]]
             cp.parking_spots = spots
-    smap.drive_on_left = True
-    smap._drivable_area_cache = None
 
 
 def _layout(cfg: TownConfig, rng: np.random.Generator, origin: np.ndarray
             ) -> Tuple[List[_Node], List[_Arm], List[_Edge]]:
     """Lattice nodes without corners; edges between lattice neighbours; corner curves between border nodes."""
-    sx = float(rng.uniform(*cfg.block_m))
-    sy = float(rng.uniform(*cfg.block_m))
-    # Lattice axes (x: angle rot, y: angle rot + shear); the rectangular default keeps the original draws.
-    rot, shear = 0.0, math.pi / 2.0
-    skewed = not cfg.lattice_is_default
-    if skewed:
-        lo, hi = cfg.shear_deg[int(rng.integers(len(cfg.shear_deg)))]
-        shear = math.radians(float(rng.uniform(lo, hi)))
-        rot = math.radians(float(rng.uniform(*cfg.rotation_deg)))
-    ax, ay = sx * geo.unit(rot), sy * geo.unit(rot + shear)
-    shift = -np.min([i * ax + j * ay for i in (0, cfg.nx - 1) for j in (0, cfg.ny - 1)], axis=0)
-    grid: Dict[Tuple[int, int], int] = {}
-    nodes: List[_Node] = []
-    corners = {(0, 0), (cfg.nx - 1, 0), (0, cfg.ny - 1), (cfg.nx - 1, cfg.ny - 1)}
-    for j in range(cfg.ny):
-        for i in range(cfg.nx):
-            if (i, j) in corners:
-                continue
-            border = i in (0, cfg.nx - 1) or j in (0, cfg.ny - 1)
-            lattice = shift + i * ax + j * ay if skewed else np.array([i * sx, j * sy])
-            c = origin + lattice + rng.uniform(-cfg.node_jitter_m, cfg.node_jitter_m, 2)
-            grid[(i, j)] = len(nodes)
-            nodes.append(_Node(len(nodes), c, "tee" if border else "signal4"))
-    arms: List[_Arm] = []
-    edges: List[_Edge] = []
-
-    def add_edge(na: int, ang_a: float, nb: int, ang_b: float, ring: bool) -> None:
-        speeds = cfg.ring_speed_limits_mps if ring and cfg.ring_speed_limits_mps else cfg.speed_limits_mps
-        e = _Edge(len(edges), -1, -1, ring, float(rng.choice(speeds)))
-        for node, ang, start in ((na, ang_a, True), (nb, ang_b, False)):
-            arms.append(_Arm(node, ang, e.idx, start))
-            nodes[node].arms.append(len(arms) - 1)
-        e.arm_a, e.arm_b = len(arms) - 2, len(arms) - 1
-        edges.append(e)
-
-    jit = math.radians(cfg.arm_jitter_deg)
-    # Opt-in junction shapes (nothing is drawn unless asked for): diagonals (5-leg) and offset junctions.
-    diagonals = _draw_diagonals(cfg, rng, grid) if cfg.five_leg_prob > 0.0 else []
-    stagger = _draw_staggers(cfg, rng, grid, nodes, ax, ay, {n for d in diagonals for n in d}) \
+    lay = _Layout(cfg, rng)
+    # 1. the lattice and its nodes (the corners are left out: they become curves)
+    lay.place_nodes(origin)
+    # 2. opt-in junction shapes (nothing is drawn unless asked for): diagonals (5-leg) and offset junctions
+    diagonals = _draw_diagonals(cfg, rng, lay.grid) if cfg.five_leg_prob > 0.0 else []
+    lay.stagger = _draw_staggers(cfg, rng, lay.grid, lay.nodes, lay.ax, lay.ay, {n for d in diagonals for n in d}) \
         if cfg.stagger_prob > 0.0 else {}
-    dropped = _dropped_inner_edges(cfg, rng, grid) if cfg.drop_inner_edge_prob > 0.0 else set()
-    minor_edges: Dict[int, int] = {}  # node of an offset junction -> its side road (the T's stem)
+    dropped = _dropped_inner_edges(cfg, rng, lay.grid) if cfg.drop_inner_edge_prob > 0.0 else set()
+    # 3. roads: between lattice neighbours, the link roads of offset junctions, the diagonals of 5-leg junctions
+    lay.add_lattice_edges(dropped)
+    lay.add_link_roads()
+    lay.add_diagonals(diagonals)
+    # 4. corner curves between border nodes
+    lay.add_corner_curves()
+    # 5. tee stems
+    lay.set_tee_stems()
+    # 6. lane counts, merges, splits; room for U-turns; the car park
+    lay.draw_lane_counts()
+    lay.widen_for_uturns()
+    if cfg.carpark:
+        lay.add_carpark()
+    return lay.nodes, lay.arms, lay.edges
 
-    def end(node: int, toward: Tuple[int, int]) -> int:
+
+class _Layout:
+    """The road layout of one town being drawn: nodes, arms and edges on a (possibly sheared, rotated) lattice.
+
+    ``grid`` maps lattice indices (i, j) to nodes; ``stagger`` is what :func:`_draw_staggers` drew;
+    ``minor_edges`` maps the node of an offset junction to its side road (the T's stem).
+    """
+
+    def __init__(self, cfg: TownConfig, rng: np.random.Generator) -> None:
+        self.cfg = cfg
+        self.rng = rng
+        self.nodes: List[_Node] = []
+        self.arms: List[_Arm] = []
+        self.edges: List[_Edge] = []
+        self.grid: Dict[Tuple[int, int], int] = {}
+        self.stagger: Dict[int, Tuple[int, int, int, int]] = {}
+        self.minor_edges: Dict[int, int] = {}
+        self.corners = {(0, 0), (cfg.nx - 1, 0), (0, cfg.ny - 1), (cfg.nx - 1, cfg.ny - 1)}
+        # lattice axes (x: angle rot, y: angle rot + shear) [rad] and vectors [m]; set by place_nodes
+        self.rot, self.shear = 0.0, math.pi / 2.0
+        self.skewed = not cfg.lattice_is_default
+        self.ax = self.ay = np.zeros(2)
+
+    def place_nodes(self, origin: np.ndarray) -> None:
+        """Draw the lattice (the rectangular default keeps the original draws) and its jittered nodes."""
+        cfg, rng = self.cfg, self.rng
+        sx = float(rng.uniform(*cfg.block_m))
+        sy = float(rng.uniform(*cfg.block_m))
+        if self.skewed:
+            lo, hi = cfg.shear_deg[int(rng.integers(len(cfg.shear_deg)))]
+            self.shear = math.radians(float(rng.uniform(lo, hi)))
+            self.rot = math.radians(float(rng.uniform(*cfg.rotation_deg)))
+        ax, ay = sx * geo.unit(self.rot), sy * geo.unit(self.rot + self.shear)
+        self.ax, self.ay = ax, ay
+        shift = -np.min([i * ax + j * ay for i in (0, cfg.nx - 1) for j in (0, cfg.ny - 1)], axis=0)
+        for j in range(cfg.ny):
+            for i in range(cfg.nx):
+                if (i, j) in self.corners:
+                    continue
+                border = i in (0, cfg.nx - 1) or j in (0, cfg.ny - 1)
+                lattice = shift + i * ax + j * ay if self.skewed else np.array([i * sx, j * sy])
+                c = origin + lattice + rng.uniform(-cfg.node_jitter_m, cfg.node_jitter_m, 2)
+                self.grid[(i, j)] = len(self.nodes)
+                self.nodes.append(_Node(len(self.nodes), c, "tee" if border else "signal4"))
+
+    def add_edge(self, na: int, ang_a: float, nb: int, ang_b: float, ring: bool) -> None:
+        """A road from node ``na`` (arm angle ``ang_a``) to ``nb`` (``ang_b``) [rad] with a drawn speed limit."""
+        cfg = self.cfg
+        speeds = cfg.ring_speed_limits_mps if ring and cfg.ring_speed_limits_mps else cfg.speed_limits_mps
+        e = _Edge(len(self.edges), -1, -1, ring, float(self.rng.choice(speeds)))
+        for node, ang, start in ((na, ang_a, True), (nb, ang_b, False)):
+            self.arms.append(_Arm(node, ang, e.idx, start))
+            self.nodes[node].arms.append(len(self.arms) - 1)
+        e.arm_a, e.arm_b = len(self.arms) - 2, len(self.arms) - 1
+        self.edges.append(e)
+
+    def end(self, node: int, toward: Tuple[int, int]) -> int:
         """The node an edge leaving ``node`` in lattice direction ``toward`` starts at (an offset junction's half)."""
-        if node not in stagger:
+        if node not in self.stagger:
             return node
-        axis, a_node, b_node, a_minor = stagger[node]
+        axis, a_node, b_node, a_minor = self.stagger[node]
         along = toward[0] if axis == 0 else toward[1]
         if along != 0:
             return b_node if along > 0 else a_node
         minor = toward[1] if axis == 0 else toward[0]
         return a_node if minor == a_minor else b_node
 
-    for (i, j), na in sorted(grid.items()):
-        for di, dj in ((1, 0), (0, 1)):
-            nb = grid.get((i + di, j + dj))
-            if nb is None or (na, nb) in dropped:
-                continue
-            na_, nb_ = end(na, (di, dj)), end(nb, (-di, -dj))
-            d = nodes[nb_].center - nodes[na_].center
+    def add_lattice_edges(self, dropped: Set[Tuple[int, int]]) -> None:
+        """Roads between lattice neighbours (but the ``dropped`` ones), arm directions jittered."""
+        cfg, rng, grid, nodes, stagger = self.cfg, self.rng, self.grid, self.nodes, self.stagger
+        jit = math.radians(cfg.arm_jitter_deg)
+        for (i, j), na in sorted(grid.items()):
+            for di, dj in ((1, 0), (0, 1)):
+                nb = grid.get((i + di, j + dj))
+                if nb is None or (na, nb) in dropped:
+                    continue
+                na_, nb_ = self.end(na, (di, dj)), self.end(nb, (-di, -dj))
+                d = nodes[nb_].center - nodes[na_].center
+                ang = math.atan2(d[1], d[0])
+                ring = (dj == 0 and j in (0, cfg.ny - 1)) or (di == 0 and i in (0, cfg.nx - 1))
+                self.add_edge(na_, ang + rng.uniform(-jit, jit), nb_, ang + math.pi + rng.uniform(-jit, jit), ring)
+                for node, ij in ((na_, (i, j)), (nb_, (i + di, j + dj))):
+                    if grid[ij] in stagger and (di if stagger[grid[ij]][0] == 1 else dj) != 0:
+                        self.minor_edges[node] = len(self.edges) - 1
+
+    def add_link_roads(self) -> None:
+        """The link road between the two halves of each offset junction."""
+        for node in sorted(self.stagger):
+            axis, a_node, b_node, _ = self.stagger[node]
+            d = self.nodes[b_node].center - self.nodes[a_node].center
             ang = math.atan2(d[1], d[0])
-            ring = (dj == 0 and j in (0, cfg.ny - 1)) or (di == 0 and i in (0, cfg.nx - 1))
-            add_edge(na_, ang + rng.uniform(-jit, jit), nb_, ang + math.pi + rng.uniform(-jit, jit), ring)
-            for node, ij in ((na_, (i, j)), (nb_, (i + di, j + dj))):
-                if grid[ij] in stagger and (di if stagger[grid[ij]][0] == 1 else dj) != 0:
-                    minor_edges[node] = len(edges) - 1
-    for node in sorted(stagger):  # the link road of each offset junction
-        axis, a_node, b_node, _ = stagger[node]
-        d = nodes[b_node].center - nodes[a_node].center
-        ang = math.atan2(d[1], d[0])
-        add_edge(a_node, ang, b_node, ang + math.pi, False)
-        edges[-1].link = True
-    def arm_towards(node: int, other: int) -> _Arm:
+            self.add_edge(a_node, ang, b_node, ang + math.pi, False)
+            self.edges[-1].link = True
+
+    def arm_towards(self, node: int, other: int) -> _Arm:
         """The arm of ``node`` whose road leads to lattice node ``other`` (or a half of it)."""
-        halves = {other, stagger[other][2]} if other in stagger else {other}
-        for a in nodes[node].arms:
+        arms, edges = self.arms, self.edges
+        halves = {other, self.stagger[other][2]} if other in self.stagger else {other}
+        for a in self.nodes[node].arms:
             e = edges[arms[a].edge]
             if arms[e.arm_b if e.arm_a == a else e.arm_a].node in halves:
                 return arms[a]
         raise AssertionError(f"node {node} has no road to node {other}")
 
-    min_half = math.radians(FIVE_LEG_MIN_GAP_DEG)
-    for a_ij, b_ij in diagonals:  # 5-leg junctions: arms bisecting the two lattice arms beside the diagonal
-        angs = []
-        for here, there in ((a_ij, b_ij), (b_ij, a_ij)):
-            arm1 = arm_towards(grid[here], grid[(there[0], here[1])])
-            arm2 = arm_towards(grid[here], grid[(here[0], there[1])])
-            half = 0.5 * geo.wrap_angle(arm2.angle_rad - arm1.angle_rad)
-            mid = arm1.angle_rad + half
-            if abs(half) < min_half:  # jitter closed the two lattice arms: open them (their roads bend a little)
-                half = math.copysign(min_half, half)
-                arm1.angle_rad, arm2.angle_rad = mid - half, mid + half
-            angs.append(mid)
-        add_edge(grid[a_ij], angs[0], grid[b_ij], angs[1], False)
-    # Corner curves: e.g. bottom-left joins (1, 0) [arm pointing west] and (0, 1) [arm pointing south].
-    nx, ny = cfg.nx, cfg.ny
-    for (ci, cj) in sorted(corners):
-        hi = (1 if ci == 0 else nx - 2, cj)  # horizontal neighbour on the corner's row
-        vi = (ci, 1 if cj == 0 else ny - 2)  # vertical neighbour on the corner's column
-        ang_h = math.pi if ci == 0 else 0.0
-        ang_v = -math.pi / 2 if cj == 0 else math.pi / 2
-        if skewed:
-            ang_h = geo.wrap_angle(rot + (math.pi if ci == 0 else 0.0))
-            ang_v = geo.wrap_angle(rot + shear + (math.pi if cj == 0 else 0.0))
-        add_edge(grid[hi], ang_h, grid[vi], ang_v, True)
-    # Tee stems: the arm that is not on the ring (at an offset junction: its side road).
-    for n in nodes:
-        if n.idx in minor_edges:
-            n.stem_arm = next(a for a in n.arms if arms[a].edge == minor_edges[n.idx])
-        elif n.kind == "tee":
-            stems = [a for a in n.arms if not edges[arms[a].edge].ring]
-            if len(n.arms) != 3 or len(stems) != 1:
-                raise AssertionError(f"border node {n.idx} has {len(n.arms)} arms / {len(stems)} stems")
-            n.stem_arm = stems[0]
-    # Lane counts, merges, splits.
-    for e in edges:
-        choices = cfg.ring_lanes if e.ring else cfg.inner_lanes
-        for side in ("fwd", "bwd"):
-            n = int(rng.choice(choices))
-            spec = _DirSpec([n])
-            u = rng.uniform()
-            if n >= 2 and u < cfg.merge_split_prob:
-                if rng.uniform() < 0.5:
-                    spec = _DirSpec([n, n - 1], [float(rng.uniform(0.35, 0.5))])  # merge
-                else:
-                    spec = _DirSpec([n - 1, n], [float(rng.uniform(0.35, 0.5))])  # split
-                spec.taper_m = float(rng.uniform(*cfg.taper_m))
-            setattr(e, side, spec)
-    # Every signalised intersection gets an approach wide enough (2 outgoing lanes) for a U-turn.
-    for n in nodes:
-        if n.kind != "signal4":
-            continue
-        def out_spec(a: int) -> _DirSpec:
-            return edges[arms[a].edge].fwd if arms[a].at_start else edges[arms[a].edge].bwd
-        if all(out_spec(a).lane_counts[0] < 2 for a in n.arms):  # first section = the one at the node
-            out_spec(n.arms[0]).lane_counts[0] = 2
-    if cfg.carpark:
-        # The first corner curve (a long ring road) carries the car park on its forward (right-hand) side.
-        e = edges[len(edges) - 4]
+    def add_diagonals(self, diagonals: List[Tuple[Tuple[int, int], Tuple[int, int]]]) -> None:
+        """5-leg junctions: a road along each diagonal, its arms bisecting the two lattice arms beside it."""
+        grid = self.grid
+        min_half = math.radians(FIVE_LEG_MIN_GAP_DEG)
+        for a_ij, b_ij in diagonals:
+            angs = []
+            for here, there in ((a_ij, b_ij), (b_ij, a_ij)):
+                arm1 = self.arm_towards(grid[here], grid[(there[0], here[1])])
+                arm2 = self.arm_towards(grid[here], grid[(here[0], there[1])])
+                half = 0.5 * planar.wrap_angle_float(arm2.angle_rad - arm1.angle_rad)
+                mid = arm1.angle_rad + half
+                if abs(half) < min_half:  # jitter closed the two lattice arms: open them (their roads bend a little)
+                    half = math.copysign(min_half, half)
+                    arm1.angle_rad, arm2.angle_rad = mid - half, mid + half
+                angs.append(mid)
+            self.add_edge(grid[a_ij], angs[0], grid[b_ij], angs[1], False)
+
+    def add_corner_curves(self) -> None:
+        """Ring roads round the corners: e.g. bottom-left joins (1, 0) [arm pointing west] and (0, 1) [arm
+        pointing south]."""
+        nx, ny = self.cfg.nx, self.cfg.ny
+        for (ci, cj) in sorted(self.corners):
+            hi = (1 if ci == 0 else nx - 2, cj)  # horizontal neighbour on the corner's row
+            vi = (ci, 1 if cj == 0 else ny - 2)  # vertical neighbour on the corner's column
+            ang_h = math.pi if ci == 0 else 0.0
+            ang_v = -math.pi / 2 if cj == 0 else math.pi / 2
+            if self.skewed:
+                ang_h = planar.wrap_angle_float(self.rot + (math.pi if ci == 0 else 0.0))
+                ang_v = planar.wrap_angle_float(self.rot + self.shear + (math.pi if cj == 0 else 0.0))
+            self.add_edge(self.grid[hi], ang_h, self.grid[vi], ang_v, True)
+
+    def set_tee_stems(self) -> None:
+        """The stem of each tee: the arm that is not on the ring (at an offset junction: its side road)."""
+        arms, edges = self.arms, self.edges
+        for n in self.nodes:
+            if n.idx in self.minor_edges:
+                n.stem_arm = next(a for a in n.arms if arms[a].edge == self.minor_edges[n.idx])
+            elif n.kind == "tee":
+                stems = [a for a in n.arms if not edges[arms[a].edge].ring]
+                if len(n.arms) != 3 or len(stems) != 1:
+                    raise AssertionError(f"border node {n.idx} has {len(n.arms)} arms / {len(stems)} stems")
+                n.stem_arm = stems[0]
+
+    def draw_lane_counts(self) -> None:
+        """Lane counts per road direction, some with a merge or a split."""
+        cfg, rng = self.cfg, self.rng
+        for e in self.edges:
+            choices = cfg.ring_lanes if e.ring else cfg.inner_lanes
+            for side in ("fwd", "bwd"):
+                n = int(rng.choice(choices))
+                spec = _DirSpec([n])
+                u = rng.uniform()
+                if n >= 2 and u < cfg.merge_split_prob:
+                    if rng.uniform() < 0.5:
+                        spec = _DirSpec([n, n - 1], [float(rng.uniform(0.35, 0.5))])  # merge
+                    else:
+                        spec = _DirSpec([n - 1, n], [float(rng.uniform(0.35, 0.5))])  # split
+                    spec.taper_m = float(rng.uniform(*cfg.taper_m))
+                setattr(e, side, spec)
+
+    def _out_spec(self, a: int) -> _DirSpec:
+        """The lanes leaving the node of arm ``a`` along its road."""
+        arm = self.arms[a]
+        return self.edges[arm.edge].fwd if arm.at_start else self.edges[arm.edge].bwd
+
+    def widen_for_uturns(self) -> None:
+        """Every signalised intersection gets an approach wide enough (2 outgoing lanes) for a U-turn."""
+        for n in self.nodes:
+            if n.kind != "signal4":
+                continue
+            if all(self._out_spec(a).lane_counts[0] < 2 for a in n.arms):  # first section = the one at the node
+                self._out_spec(n.arms[0]).lane_counts[0] = 2
+
+    def add_carpark(self) -> None:
+        """The first corner curve (a long ring road) carries the car park on its forward (right-hand) side."""
+        e = self.edges[len(self.edges) - 4]
         n = e.fwd.lane_counts[0]
         e.fwd = _DirSpec([n, n, n], [0.2, 0.8], taper_m=8.0, carpark=True)
-    return nodes, arms, edges
 
 
 def _draw_diagonals(cfg: TownConfig, rng: np.random.Generator, grid: Dict[Tuple[int, int], int]
@@ -654,29 +738,31 @@ def _dropped_inner_edges(cfg: TownConfig, rng: np.random.Generator, grid: Dict[T
     corner_links = [(grid[(1, 0)], grid[(0, 1)]), (grid[(nx - 2, 0)], grid[(nx - 1, 1)]),
                     (grid[(1, ny - 1)], grid[(0, ny - 2)]), (grid[(nx - 2, ny - 1)], grid[(nx - 1, ny - 2)])]
     dropped: Set[Tuple[int, int]] = set()
-
-    def connected(without: set) -> bool:
-        adj: Dict[int, List[int]] = {n: [] for n in degree}
-        for a, b in pairs + corner_links:
-            if (a, b) not in without:
-                adj[a].append(b)
-                adj[b].append(a)
-        seen, todo = {pairs[0][0]}, [pairs[0][0]]
-        while todo:
-            for nb in adj[todo.pop()]:
-                if nb not in seen:
-                    seen.add(nb)
-                    todo.append(nb)
-        return len(seen) == len(degree)
-
     for na, nb in pairs:
         if degree[na] < 4 or degree[nb] < 4:  # border nodes (tees) and already dropped junctions keep theirs
             continue
-        if rng.uniform() < cfg.drop_inner_edge_prob and connected(dropped | {(na, nb)}):
+        if rng.uniform() < cfg.drop_inner_edge_prob and _connected(degree, pairs + corner_links, pairs[0][0],
+                                                                   dropped | {(na, nb)}):
             dropped.add((na, nb))
             degree[na] -= 1
             degree[nb] -= 1
     return dropped
+
+
+def _connected(nodes, links: List[Tuple[int, int]], start: int, without: Set[Tuple[int, int]]) -> bool:
+    """Whether every one of ``nodes`` is reached from ``start`` along the undirected ``links`` not ``without``."""
+    adj: Dict[int, List[int]] = {n: [] for n in nodes}
+    for a, b in links:
+        if (a, b) not in without:
+            adj[a].append(b)
+            adj[b].append(a)
+    seen, todo = {start}, [start]
+    while todo:
+        for nb in adj[todo.pop()]:
+            if nb not in seen:
+                seen.add(nb)
+                todo.append(nb)
+    return len(seen) == len(nodes)
 
 
 def _half_width_m(e: _Edge, w: float, median: float) -> float:
@@ -721,7 +807,7 @@ def _build_edge(cfg: TownConfig, rng: np.random.Generator, b: _Builder, nodes: L
         r_req = max(cfg.bend_min_radius_m + _half_width_m(e, w, median) - w / 2.0,
                     hw_out + cfg.walkway_width_m + 3.0)
         e.centerline = _bend(cfg, rng, e.centerline, r_req)
-    length = geo.polyline_length_m(e.centerline)
+    length = planar.polyline_length_m(e.centerline)
     for side in ("fwd", "bwd"):
         spec: _DirSpec = getattr(e, side)
         cl = _dir_centerline(e, side)
@@ -790,15 +876,15 @@ def _bend(cfg: TownConfig, rng: np.random.Generator, cl: np.ndarray, min_radius_
     if rng.uniform() >= cfg.bend_prob:
         return cl
     k = int(rng.choice(cfg.bend_modes))
-    length = geo.polyline_length_m(cl)
+    length = planar.polyline_length_m(cl)
     amp = min(float(rng.uniform(*cfg.bend_amplitude_m)), 0.15 * length) * (1.0 if rng.uniform() < 0.5 else -1.0)
-    u = geo.arc_lengths(cl) / length
+    u = planar.arc_lengths(cl) / length
     shape = np.sin(math.pi * k * u) * np.sin(math.pi * u) ** 2
     shape[0] = shape[-1] = 0.0
     for _ in range(16):
         bent = geo.offset(cl, amp * shape)
         if geo.min_radius_m(bent) >= min_radius_m:
-            out = geo.resample(bent, cfg.step_m)
+            out = planar.resample_by_step(bent, cfg.step_m)
             out[0], out[-1] = cl[0], cl[-1]
             return out
         amp *= 0.8
@@ -812,7 +898,7 @@ def _midblock_crosswalk(cfg: TownConfig, b: _Builder, e: _Edge, hw_out: float, l
     edge_conns = [c for f in lanes for c in b.m.lanes[f].successor_fids
                   if b.m.intersections.get(b.m.lane_connectors[c].intersection_fid) is not None]
     for frac in (0.2, 0.8, 0.25, 0.75, 0.3, 0.7):
-        p, h = geo.point_at_s(e.centerline, frac * length)
+        p, h = planar.point_at_arc_length(e.centerline, frac * length)
         poly = geo.rectangle(p, h, cfg.crosswalk_width_m, 2.0 * hw_out)
         if any(b.m.lane_connectors[c].polygon.intersects(poly) for c in edge_conns):
             continue
@@ -860,9 +946,9 @@ def _carpark(cfg: TownConfig, b: _Builder, e: _Edge, cl: np.ndarray, cuts: List[
     spots = []
     bay_center_off = off - w / 2 - 0.6 - 2.6
     for s in np.arange(a0 + 3.0, a1 - 3.0, 2.7):
-        p, h = geo.point_at_s(cl, float(s))
+        p, h = planar.point_at_arc_length(cl, float(s))
         c = p + bay_center_off * geo.left_normal(h)
-        spots.append([c[0], c[1], geo.wrap_angle(h + math.pi / 2)])
+        spots.append([c[0], c[1], planar.wrap_angle_float(h + math.pi / 2)])
     spots_arr = np.array(spots)
     far = geo.slice_by_s(cl, a0, a1, cfg.step_m)
     bays = geo.strip_polygon(geo.offset(far, off - w / 2), geo.offset(far, bay_center_off - 3.2))
@@ -877,7 +963,7 @@ def _carpark(cfg: TownConfig, b: _Builder, e: _Edge, cl: np.ndarray, cuts: List[
 def _turn_type(in_heading: float, out_angle: float, same_arm: bool) -> str:
     if same_arm:
         return mm.TURN_UTURN
-    rel = geo.wrap_angle(out_angle - in_heading)
+    rel = planar.wrap_angle_float(out_angle - in_heading)
     if abs(rel) < math.radians(35.0):
         return mm.TURN_STRAIGHT
     return mm.TURN_LEFT if rel > 0 else mm.TURN_RIGHT
@@ -892,137 +978,198 @@ def _approach(e: _Edge, arm: _Arm) -> Tuple[List[int], List[int]]:
 
 def _build_junction(cfg: TownConfig, rng: np.random.Generator, b: _Builder, node: _Node, arms: List[_Arm],
                     edges: List[_Edge], w: float, median: float) -> None:
-    m = b.m
-    ifid = b.fid()
-    signal = node.kind == "signal4"
-    movements: Dict[Tuple[int, int], str] = {}
-    conns_by_arm_turn: Dict[Tuple[int, str], List[int]] = {}
-    conn_fids: List[int] = []
+    """The connectors, stop lines, crosswalks and intersection of one node (fids drawn in this order)."""
+    j = _Junction(b, node, arms, edges)
+    # 1. movements from every arm into every other (U-turns on some signalised approaches)
+    uturn_arms = _uturn_arms(cfg, rng, j, w, median)
+    for ai in node.arms:
+        j.add_movements(ai, ai in uturn_arms)
+    # 2. outgoing lanes that no movement enters
+    j.connect_unreached_outgoing()
+    # 3. stop lines: traffic-light (signalised) on every approach lane, stop signs on the tee's stem
+    j.add_stop_lines(w)
+    # 4. crosswalks across every arm of a signalised intersection, just inside the mouth
+    mouths = j.add_crosswalks(cfg, w, median)
+    # 5. the intersection: its polygon (round the mouths, connectors and crosswalks) and phases
+    j.add_intersection(mouths)
+
+
+def _uturn_arms(cfg: TownConfig, rng: np.random.Generator, j: "_Junction", w: float, median: float) -> Set[int]:
+    """The arms of a signalised junction whose approach gets a U-turn connector (none at a tee)."""
     # U-turns only into >= 2 lanes (a U-turn into one lane would be tighter than any car turns); at least one
     # per signalised intersection where possible.
     # Also wide enough that the U-turn radius is >= 3.6 m (always so in the grid family: median + 2 lanes >= 7.6 m).
-    eligible = [ai for ai in node.arms if len(_approach(edges[arms[ai].edge], arms[ai])[1]) >= 2
-                and median + len(_approach(edges[arms[ai].edge], arms[ai])[1]) * w >= 7.2] if signal else []
+    eligible = [ai for ai in j.node.arms if len(j.approach(ai)[1]) >= 2
+                and median + len(j.approach(ai)[1]) * w >= 7.2] if j.signal else []
     uturn_arms = {ai for ai in eligible if rng.uniform() < cfg.uturn_prob}
     if eligible and not uturn_arms:
         uturn_arms = {eligible[0]}
-    for ai in node.arms:
-        arm = arms[ai]
-        e = edges[arm.edge]
-        incoming, _ = _approach(e, arm)
+    return uturn_arms
+
+
+def _lane_pairs(turn: str, incoming: List[int], outgoing: List[int]) -> List[Tuple[int, int]]:
+    """(incoming lane, outgoing lane) pairs a movement of type ``turn`` connects (lanes leftmost first)."""
+    pairs: List[Tuple[int, int]]
+    if turn == mm.TURN_STRAIGHT:
+        k = min(len(incoming), len(outgoing))
+        pairs = [(incoming[i], outgoing[i]) for i in range(k)]
+        pairs += [(incoming[-1], outgoing[i]) for i in range(k, len(outgoing))]
+    elif turn == mm.TURN_LEFT:  # into the nearest lane; also the next one on roads of >= 3 lanes, so
+        pairs = [(incoming[0], outgoing[0])]  # that middle lanes are reached (never in the grid family)
+        pairs += [(incoming[0], outgoing[1])] if len(outgoing) >= 3 else []
+    elif turn == mm.TURN_RIGHT:
+        pairs = [(incoming[-1], outgoing[-1])]
+        pairs += [(incoming[-1], outgoing[-2])] if len(outgoing) >= 3 else []
+    else:
+        pairs = [(incoming[0], outgoing[-1])]
+    return pairs
+
+
+class _Junction:
+    """The connectors of one junction being built: all of them, by (arm in, turn), and the movement (turn type)
+    of each (arm in, arm out)."""
+
+    def __init__(self, b: _Builder, node: _Node, arms: List[_Arm], edges: List[_Edge]) -> None:
+        self.b = b
+        self.m = b.m
+        self.node = node
+        self.arms = arms
+        self.edges = edges
+        self.ifid = b.fid()
+        self.signal = node.kind == "signal4"
+        self.movements: Dict[Tuple[int, int], str] = {}
+        self.conns_by_arm_turn: Dict[Tuple[int, str], List[int]] = {}
+        self.conn_fids: List[int] = []
+
+    def approach(self, ai: int) -> Tuple[List[int], List[int]]:
+        """(incoming, outgoing) lane fids of arm ``ai`` at the node, leftmost first."""
+        return _approach(self.edges[self.arms[ai].edge], self.arms[ai])
+
+    def speed_mps(self, ai: int, aj: int) -> float:
+        """Speed limit of a movement from arm ``ai`` into arm ``aj``: the lower of the two roads'."""
+        return min(self.edges[self.arms[ai].edge].speed_mps, self.edges[self.arms[aj].edge].speed_mps)
+
+    def add(self, src: int, dst: int, turn: str, speed_mps: float, ai: int) -> None:
+        """A connector ``src`` -> ``dst`` of the movement leaving arm ``ai``."""
+        cf = self.b.connector(src, dst, turn, speed_mps, self.ifid)
+        self.conn_fids.append(cf)
+        self.conns_by_arm_turn.setdefault((ai, turn), []).append(cf)
+
+    def add_movements(self, ai: int, allow_uturn: bool) -> None:
+        """The movements from arm ``ai`` into every other arm (and back into it when ``allow_uturn``)."""
+        arm = self.arms[ai]
+        incoming, _ = self.approach(ai)
         in_heading = arm.angle_rad + math.pi
         lane_out_count: Dict[int, int] = {f: 0 for f in incoming}
-        allow_uturn = ai in uturn_arms
-        for aj in node.arms:
+        for aj in self.node.arms:
             if aj == ai and not allow_uturn:
                 continue
-            out_arm = arms[aj]
-            _, outgoing = _approach(edges[out_arm.edge], out_arm)
-            turn = _turn_type(in_heading, out_arm.angle_rad, aj == ai)
-            movements[(ai, aj)] = turn
-            pairs: List[Tuple[int, int]]
-            if turn == mm.TURN_STRAIGHT:
-                k = min(len(incoming), len(outgoing))
-                pairs = [(incoming[i], outgoing[i]) for i in range(k)]
-                pairs += [(incoming[-1], outgoing[i]) for i in range(k, len(outgoing))]
-            elif turn == mm.TURN_LEFT:  # into the nearest lane; also the next one on roads of >= 3 lanes, so
-                pairs = [(incoming[0], outgoing[0])]  # that middle lanes are reached (never in the grid family)
-                pairs += [(incoming[0], outgoing[1])] if len(outgoing) >= 3 else []
-            elif turn == mm.TURN_RIGHT:
-                pairs = [(incoming[-1], outgoing[-1])]
-                pairs += [(incoming[-1], outgoing[-2])] if len(outgoing) >= 3 else []
-            else:
-                pairs = [(incoming[0], outgoing[-1])]
-            speed = min(e.speed_mps, edges[out_arm.edge].speed_mps)
-            for src, dst in pairs:
-                cf = b.connector(src, dst, turn, speed, ifid)
+            _, outgoing = self.approach(aj)
+            turn = _turn_type(in_heading, self.arms[aj].angle_rad, aj == ai)
+            self.movements[(ai, aj)] = turn
+            speed = self.speed_mps(ai, aj)
+            for src, dst in _lane_pairs(turn, incoming, outgoing):
+                self.add(src, dst, turn, speed, ai)
                 lane_out_count[src] += 1
-                conn_fids.append(cf)
-                conns_by_arm_turn.setdefault((ai, turn), []).append(cf)
         # Lanes that got no movement (e.g. a middle lane at a tee) continue straight or turn like their neighbour.
         for i, src in enumerate(incoming):
             if lane_out_count[src]:
                 continue
-            candidates = sorted((aj for aj in node.arms if aj != ai and (ai, aj) in movements),
-                                key=lambda aj: movements[(ai, aj)] != mm.TURN_STRAIGHT)
-            for aj in candidates:
-                    _, outgoing = _approach(edges[arms[aj].edge], arms[aj])
-                    turn = movements[(ai, aj)]
-                    cf = b.connector(src, outgoing[min(i, len(outgoing) - 1)], turn,
-                                     min(e.speed_mps, edges[arms[aj].edge].speed_mps), ifid)
-                    conn_fids.append(cf)
-                    conns_by_arm_turn.setdefault((ai, turn), []).append(cf)
-                    break
-    # Outgoing lanes that no movement enters (e.g. the middle of three lanes leaving a tee along its stem, reached
-    # only by turns) get a connector of the movement into their arm, straight first, from the lane that turn
-    # leaves (the grid family never has such lanes).
-    reached = {m.lane_connectors[c].entry_lane_fid for c in conn_fids}
-    for aj in node.arms:
-        _, outgoing = _approach(edges[arms[aj].edge], arms[aj])
-        for i, dst in enumerate(outgoing):
-            sources = sorted((ai for ai in node.arms if ai != aj and (ai, aj) in movements),
-                             key=lambda ai: movements[(ai, aj)] != mm.TURN_STRAIGHT)
-            if dst in reached or not sources:
+            candidates = sorted((aj for aj in self.node.arms if aj != ai and (ai, aj) in self.movements),
+                                key=lambda aj: self.movements[(ai, aj)] != mm.TURN_STRAIGHT)
+            if candidates:
+                aj = candidates[0]
+                _, outgoing = self.approach(aj)
+                self.add(src, outgoing[min(i, len(outgoing) - 1)], self.movements[(ai, aj)], self.speed_mps(ai, aj),
+                         ai)
+
+    def _sources_into(self, aj: int) -> List[int]:
+        """Arms with a movement into arm ``aj``, the straight one first."""
+        return sorted((ai for ai in self.node.arms if ai != aj and (ai, aj) in self.movements),
+                      key=lambda ai: self.movements[(ai, aj)] != mm.TURN_STRAIGHT)
+
+    def connect_unreached_outgoing(self) -> None:
+        """Outgoing lanes that no movement enters (e.g. the middle of three lanes leaving a tee along its stem,
+        reached only by turns) get a connector of the movement into their arm, straight first, from the lane that
+        turn leaves (the grid family never has such lanes)."""
+        reached = {self.m.lane_connectors[c].entry_lane_fid for c in self.conn_fids}
+        for aj in self.node.arms:
+            _, outgoing = self.approach(aj)
+            for i, dst in enumerate(outgoing):
+                sources = self._sources_into(aj)
+                if dst in reached or not sources:
+                    continue
+                ai = sources[0]
+                incoming, _ = self.approach(ai)
+                turn = self.movements[(ai, aj)]
+                src = {mm.TURN_LEFT: incoming[0], mm.TURN_RIGHT: incoming[-1]}.get(
+                    turn, incoming[min(i, len(incoming) - 1)])
+                self.add(src, dst, turn, self.speed_mps(ai, aj), ai)
+                reached.add(dst)
+
+    def add_stop_lines(self, w: float) -> None:
+        """Traffic-light stop lines on every approach lane of a signalised junction, stop signs on a tee's stem
+        (``w`` [m] wide)."""
+        m, signal = self.m, self.signal
+        for ai in self.node.arms:
+            incoming, _ = self.approach(ai)
+            if not signal and ai != self.node.stem_arm:
                 continue
-            ai = sources[0]
-            incoming, _ = _approach(edges[arms[ai].edge], arms[ai])
-            turn = movements[(ai, aj)]
-            src = {mm.TURN_LEFT: incoming[0], mm.TURN_RIGHT: incoming[-1]}.get(
-                turn, incoming[min(i, len(incoming) - 1)])
-            speed = min(edges[arms[ai].edge].speed_mps, edges[arms[aj].edge].speed_mps)
-            cf = b.connector(src, dst, turn, speed, ifid)
-            conn_fids.append(cf)
-            conns_by_arm_turn.setdefault((ai, turn), []).append(cf)
-            reached.add(dst)
-    # Stop lines: traffic-light (signalised) on every approach lane, stop signs on the tee's stem.
-    for ai in node.arms:
-        arm = arms[ai]
-        incoming, _ = _approach(edges[arm.edge], arm)
-        if not signal and ai != node.stem_arm:
-            continue
-        for lf in incoming:
-            lane = m.lanes[lf]
-            p, h = geo.point_at_s(lane.baseline, lane.length_m - 1.0)
-            poly = geo.rectangle(p + 0.1 * geo.unit(h), h, 2.4, w)
-            sf = b.fid()
-            controlled = list(lane.successor_fids)
-            stype = mm.STOP_TRAFFIC_LIGHT if signal else mm.STOP_SIGN
-            m.stop_polygons[sf] = mm.StopPolygon(sf, stype, poly, controlled)
-            for cf in controlled:
-                if signal:
-                    m.lane_connectors[cf].traffic_light_stop_line_fids.append(sf)
-                else:
-                    m.lane_connectors[cf].stop_sign_fids.append(sf)
-    # Crosswalks across every arm of a signalised intersection, just inside the mouth.
-    mouths = []
-    for ai in node.arms:
-        arm = arms[ai]
-        e = edges[arm.edge]
-        hw = _half_width_m(e, w, median) + cfg.shoulder_m
-        u = geo.unit(arm.angle_rad)
-        nrm = geo.left_normal(arm.angle_rad)
-        mouth_c = node.center + arm.setback_m * u
-        mouths += [mouth_c + hw * nrm, mouth_c - hw * nrm]
-        if signal:
-            c = node.center + (arm.setback_m - 1.0 - cfg.crosswalk_width_m / 2.0) * u
-            poly = geo.rectangle(c, arm.angle_rad, cfg.crosswalk_width_m, 2.0 * hw)
-            cw = b.fid()
-            crossed = [f for f in conn_fids if m.lane_connectors[f].polygon.intersects(poly)]
-            m.crosswalks[cw] = mm.Crosswalk(cw, poly, tuple(c + hw * nrm), tuple(c - hw * nrm), crossed)
-    pieces = [MultiPoint([tuple(p) for p in mouths]).convex_hull]
-    pieces += [m.lane_connectors[f].polygon.buffer(1.5, join_style=2) for f in conn_fids]
-    poly = geo.as_polygon(unary_union(pieces).convex_hull.buffer(0.3, join_style=2), f"intersection {ifid}")
-    crosswalks = [m.crosswalks[f].polygon for f in range(ifid + 1, b._next) if f in m.crosswalks]
-    if any(not poly.contains(cw) for cw in crosswalks):  # sharply skewed arms: the hull of the mouths cuts them
-        pieces += crosswalks
+            for lf in incoming:
+                lane = m.lanes[lf]
+                p, h = planar.point_at_arc_length(lane.baseline, lane.length_m - 1.0)
+                poly = geo.rectangle(p + 0.1 * geo.unit(h), h, 2.4, w)
+                sf = self.b.fid()
+                controlled = list(lane.successor_fids)
+                stype = mm.STOP_TRAFFIC_LIGHT if signal else mm.STOP_SIGN
+                m.stop_polygons[sf] = mm.StopPolygon(sf, stype, poly, controlled)
+                for cf in controlled:
+                    if signal:
+                        m.lane_connectors[cf].traffic_light_stop_line_fids.append(sf)
+                    else:
+                        m.lane_connectors[cf].stop_sign_fids.append(sf)
+
+    def add_crosswalks(self, cfg: TownConfig, w: float, median: float) -> List[np.ndarray]:
+        """Crosswalks across every arm of a signalised junction, just inside the mouth.
+
+        :return: the corners (2,) [m] of every arm's mouth (road edge to road edge, shoulders included).
+        """
+        m, node = self.m, self.node
+        mouths = []
+        for ai in node.arms:
+            arm = self.arms[ai]
+            e = self.edges[arm.edge]
+            hw = _half_width_m(e, w, median) + cfg.shoulder_m
+            u = geo.unit(arm.angle_rad)
+            nrm = geo.left_normal(arm.angle_rad)
+            mouth_c = node.center + arm.setback_m * u
+            mouths += [mouth_c + hw * nrm, mouth_c - hw * nrm]
+            if self.signal:
+                c = node.center + (arm.setback_m - 1.0 - cfg.crosswalk_width_m / 2.0) * u
+                poly = geo.rectangle(c, arm.angle_rad, cfg.crosswalk_width_m, 2.0 * hw)
+                cw = self.b.fid()
+                crossed = [f for f in self.conn_fids if m.lane_connectors[f].polygon.intersects(poly)]
+                m.crosswalks[cw] = mm.Crosswalk(cw, poly, tuple(c + hw * nrm), tuple(c - hw * nrm), crossed)
+        return mouths
+
+    def add_intersection(self, mouths: List[np.ndarray]) -> None:
+        """The intersection: the convex hull of the mouths and connectors (and of its crosswalks where the hull
+        cuts them), its phases when signalised and its approaches."""
+        m, b, ifid, node, signal = self.m, self.b, self.ifid, self.node, self.signal
+        pieces = [MultiPoint([tuple(p) for p in mouths]).convex_hull]
+        pieces += [m.lane_connectors[f].polygon.buffer(1.5, join_style=2) for f in self.conn_fids]
         poly = geo.as_polygon(unary_union(pieces).convex_hull.buffer(0.3, join_style=2), f"intersection {ifid}")
-    phases: List[List[int]] = []
-    if signal:
-        phases = _phases(node, arms, conns_by_arm_turn)
-    m.intersections[ifid] = mm.Intersection(
-        ifid, poly, signal, conn_fids, phases,
-        sorted({m.lanes[f].roadblock_fid for ai in node.arms for f in _approach(edges[arms[ai].edge], arms[ai])[0]}),
-        (float(node.center[0]), float(node.center[1])), "signalised" if signal else "tee")
+        crosswalks = [m.crosswalks[f].polygon for f in range(ifid + 1, b._next) if f in m.crosswalks]
+        if any(not poly.contains(cw) for cw in crosswalks):  # sharply skewed arms: the hull of the mouths cuts them
+            pieces += crosswalks
+            poly = geo.as_polygon(unary_union(pieces).convex_hull.buffer(0.3, join_style=2), f"intersection {ifid}")
+        phases: List[List[int]] = []
+        if signal:
+            phases = _phases(node, self.arms, self.conns_by_arm_turn)
+        m.intersections[ifid] = mm.Intersection(
+            ifid, poly, signal, self.conn_fids, phases,
+            sorted({m.lanes[f].roadblock_fid for ai in node.arms for f in self.approach(ai)[0]}),
+            (float(node.center[0]), float(node.center[1])), "signalised" if signal else "tee")
 
 
 def _phases(node: _Node, arms: List[_Arm], conns: Dict[Tuple[int, str], List[int]]) -> List[List[int]]:
@@ -1031,7 +1178,7 @@ def _phases(node: _Node, arms: List[_Arm], conns: Dict[Tuple[int, str], List[int
     per other arm with all of its movements (split phasing)."""
     order = list(node.arms)
     first = order[0]
-    opp = max(order[1:], key=lambda a: abs(geo.wrap_angle(arms[a].angle_rad - arms[first].angle_rad)))
+    opp = max(order[1:], key=lambda a: abs(planar.wrap_angle_float(arms[a].angle_rad - arms[first].angle_rad)))
     axis_a = [first, opp]
     axis_b = [a for a in order if a not in axis_a]
     phases = []
@@ -1048,7 +1195,7 @@ def _spawn_points(cfg: TownConfig, smap: mm.SynthMap) -> None:
     for lane in smap.lanes.values():
         length = lane.length_m
         for s in np.arange(cfg.spawn_step_m / 2.0, length - 2.0, cfg.spawn_step_m):
-            p, h = geo.point_at_s(lane.baseline, float(s))
+            p, h = planar.point_at_arc_length(lane.baseline, float(s))
             smap.spawn_points.append(mm.SpawnPoint(lane.fid, float(s), float(p[0]), float(p[1]), h))
 
 

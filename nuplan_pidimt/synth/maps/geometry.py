@@ -1,6 +1,7 @@
-"""Polyline geometry for the map generator: sampling, offsets, Bezier connectors, strips between boundaries.
+"""Polyline geometry of the map generator: offsets, Bezier connectors, strips between boundaries, polygons.
 
-All points are (N, 2) float64 arrays in metres; headings [rad] counter-clockwise from +x.
+All points are (N, 2) float64 arrays in metres; headings [rad] counter-clockwise from +x. Arc lengths, resampling,
+vertex headings and angle wrapping are in :mod:`nuplan_pidimt.geometry.planar`.
 """
 from __future__ import annotations
 
@@ -10,6 +11,9 @@ from typing import Tuple, Union
 import numpy as np
 from shapely.geometry import Polygon
 from shapely.validation import make_valid
+
+from nuplan_pidimt.geometry.planar import arc_lengths, points_at_arc_lengths, resample_by_step, vertex_headings, \
+    wrap_angle_float
 
 
 def unit(heading_rad: float) -> np.ndarray:
@@ -22,31 +26,6 @@ def left_normal(heading_rad: float) -> np.ndarray:
     return np.array([-math.sin(heading_rad), math.cos(heading_rad)])
 
 
-def wrap_angle(angle_rad: float) -> float:
-    """Angle wrapped to [-pi, pi)."""
-    return (angle_rad + math.pi) % (2.0 * math.pi) - math.pi
-
-
-def polyline_length_m(points: np.ndarray) -> float:
-    """Total length [m] of a polyline (N, 2)."""
-    return float(np.sum(np.linalg.norm(np.diff(points, axis=0), axis=1)))
-
-
-def arc_lengths(points: np.ndarray) -> np.ndarray:
-    """Cumulative arc length (N,) [m], starting at 0."""
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-
-
-def vertex_headings(points: np.ndarray) -> np.ndarray:
-    """Heading (N,) [rad] at every vertex: forward difference at the start, backward at the end, central inside."""
-    d = np.empty_like(points)
-    d[0] = points[1] - points[0]
-    d[-1] = points[-1] - points[-2]
-    if len(points) > 2:
-        d[1:-1] = points[2:] - points[:-2]
-    return np.arctan2(d[:, 1], d[:, 0])
-
-
 def end_heading(points: np.ndarray) -> float:
     """Heading [rad] of the last segment."""
     d = points[-1] - points[-2]
@@ -57,16 +36,6 @@ def start_heading(points: np.ndarray) -> float:
     """Heading [rad] of the first segment."""
     d = points[1] - points[0]
     return math.atan2(d[1], d[0])
-
-
-def resample(points: np.ndarray, step_m: float) -> np.ndarray:
-    """Resample a polyline at (nearly) uniform arc length, keeping both ends exactly; >= 2 points."""
-    s = arc_lengths(points)
-    n = max(2, int(math.ceil(s[-1] / step_m)) + 1)
-    s_new = np.linspace(0.0, s[-1], n)
-    out = np.stack([np.interp(s_new, s, points[:, 0]), np.interp(s_new, s, points[:, 1])], axis=1)
-    out[0], out[-1] = points[0], points[-1]
-    return out
 
 
 def offset(points: np.ndarray, lateral_m: Union[float, np.ndarray]) -> np.ndarray:
@@ -89,18 +58,7 @@ def slice_by_s(points: np.ndarray, s0_m: float, s1_m: float, step_m: float) -> n
     """The part of a polyline between arc lengths s0 and s1 [m], resampled at about ``step_m``."""
     s = arc_lengths(points)
     n = max(2, int(math.ceil((s1_m - s0_m) / step_m)) + 1)
-    s_new = np.linspace(s0_m, s1_m, n)
-    return np.stack([np.interp(s_new, s, points[:, 0]), np.interp(s_new, s, points[:, 1])], axis=1)
-
-
-def point_at_s(points: np.ndarray, s_m: float) -> Tuple[np.ndarray, float]:
-    """Position (2,) and heading [rad] at arc length ``s_m`` [m]."""
-    s = arc_lengths(points)
-    s_m = float(np.clip(s_m, 0.0, s[-1]))
-    i = int(np.clip(np.searchsorted(s, s_m, side="right") - 1, 0, len(points) - 2))
-    seg = points[i + 1] - points[i]
-    frac = (s_m - s[i]) / max(s[i + 1] - s[i], 1e-12)
-    return points[i] + frac * seg, math.atan2(seg[1], seg[0])
+    return points_at_arc_lengths(points, s, np.linspace(s0_m, s1_m, n))
 
 
 def _bezier_controls(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float,
@@ -108,7 +66,7 @@ def _bezier_controls(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float,
     chord = float(np.linalg.norm(p1 - p0))
     if chord < 1e-6:
         raise ValueError(f"bezier: start and end coincide at {p0}")
-    turn = abs(wrap_angle(h1 - h0))
+    turn = abs(wrap_angle_float(h1 - h0))
     if turn > 1e-3:
         radius = chord / (2.0 * math.sin(min(turn, math.pi - 1e-3) / 2.0))
         arm = 4.0 / 3.0 * math.tan(turn / 4.0) * radius
@@ -132,7 +90,7 @@ def bezier(p0: np.ndarray, h0: float, p1: np.ndarray, h1: float, step_m: float,
     """
     c0, c1 = _bezier_controls(p0, h0, p1, h1, tangent_scale)
     dense = _bezier_eval(p0, c0, c1, p1, np.linspace(0.0, 1.0, 400))
-    out = resample(dense, step_m)
+    out = resample_by_step(dense, step_m)
     out[0], out[-1] = p0, p1
     return out
 
@@ -150,7 +108,7 @@ def with_end_tangents(points: np.ndarray, h0: float, h1: float, gap_m: float = 0
 
 def straight(p0: np.ndarray, heading_rad: float, length_m: float, step_m: float) -> np.ndarray:
     """A straight polyline from p0 along a heading."""
-    return resample(np.stack([p0, p0 + length_m * unit(heading_rad)]), step_m)
+    return resample_by_step(np.stack([p0, p0 + length_m * unit(heading_rad)]), step_m)
 
 
 def min_radius_m(points: np.ndarray) -> float:

@@ -9,7 +9,7 @@ no spatial index is built (the devkit reads whole layers with ``pyogrio.read_dat
 geopandas; it needs no index). The devkit-side tests read the file back with pyogrio/geopandas exactly as
 ``GPKGMapsDB.load_vector_layer`` does and compare with what was written.
 
-Layout written (see ``shared/docs/DEVKIT.md``):
+Layout written (what the devkit v1.2.2's ``GPKGMapsDB`` reads):
 
 * ``gpkg_spatial_ref_sys`` with the three rows the standard requires and the map's UTM zone (WKT with EPSG
   authority, so GDAL/pyproj identify it as ``EPSG:<epsg>`` and ``to_crs`` is the identity),

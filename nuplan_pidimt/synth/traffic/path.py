@@ -15,6 +15,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
+from nuplan_pidimt.geometry.planar import arc_lengths, points_at_arc_lengths, polyline_length_m, \
+    resample_distinct_by_step
 from nuplan_pidimt.synth.map_model import SynthMap
 
 PATH_STEP_M = 0.5  # [m] spacing of path samples
@@ -30,21 +32,6 @@ class PathSegment:
     s0_m: float
     s1_m: float
     lane_s0_m: float = 0.0
-
-
-def resample_polyline(points: np.ndarray, step_m: float) -> np.ndarray:
-    """(N, 2) polyline -> (K, 2) points every ``step_m`` metres of arc length (end point included)."""
-    pts = np.asarray(points, dtype=np.float64)
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    keep = np.concatenate([[True], seg > 1e-9])
-    pts = pts[keep]
-    seg = seg[seg > 1e-9]
-    if pts.shape[0] < 2:
-        raise ValueError("resample_polyline: polyline needs two distinct points")
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    n = max(2, int(np.ceil(s[-1] / step_m)) + 1)
-    s_new = np.linspace(0.0, s[-1], n)
-    return np.stack([np.interp(s_new, s, pts[:, 0]), np.interp(s_new, s, pts[:, 1])], axis=1)
 
 
 def gaussian_smooth(points: np.ndarray, sigma_samples: float) -> np.ndarray:
@@ -71,13 +58,12 @@ class DrivePath:
     """A smooth path: samples ``xy`` (K, 2), arc length ``s`` (K,), heading (K,) [rad], curvature (K,) [1/m]."""
 
     def __init__(self, xy: np.ndarray, segments: List[PathSegment], smooth: bool = True) -> None:
-        pts = resample_polyline(xy, PATH_STEP_M)
+        pts = resample_distinct_by_step(xy, PATH_STEP_M)
         if smooth:
             pts = gaussian_smooth(pts, SMOOTH_SIGMA_M / PATH_STEP_M)
-            pts = resample_polyline(pts, PATH_STEP_M)
+            pts = resample_distinct_by_step(pts, PATH_STEP_M)
         self.xy = pts
-        d = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-        self.s = np.concatenate([[0.0], np.cumsum(d)])
+        self.s = arc_lengths(pts)
         # rescale segment boundaries to the resampled length (smoothing shortens corners slightly)
         raw_len = segments[-1].s1_m if segments else self.s[-1]
         scale = self.s[-1] / raw_len if raw_len > 0 else 1.0
@@ -151,7 +137,7 @@ class DrivePath:
 
 def _lane_local_s(baseline: np.ndarray, xy: np.ndarray) -> float:
     """Arc length along ``baseline`` of the point nearest to ``xy`` (vertex resolution after resampling)."""
-    pts = resample_polyline(baseline, 0.25)
+    pts = resample_distinct_by_step(baseline, 0.25)
     i = int(np.argmin(np.sum((pts - xy) ** 2, axis=1)))
     return 0.25 * i
 
@@ -162,19 +148,18 @@ def route_polyline(m: SynthMap, fids: Sequence[int], start_s_m: float = 0.0) -> 
     segments: List[PathSegment] = []
     s_acc = 0.0
     for k, fid in enumerate(fids):
-        pts = resample_polyline(m.lane_or_connector(fid).baseline, ROUTE_STEP_M)
+        pts = resample_distinct_by_step(m.lane_or_connector(fid).baseline, ROUTE_STEP_M)
         lane_s0 = 0.0
         if k == 0 and start_s_m > 0:
-            seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-            cs = np.concatenate([[0.0], np.cumsum(seg)])
+            cs = arc_lengths(pts)
             s0 = min(float(start_s_m), cs[-1] - 0.3)
             i0 = int(np.searchsorted(cs, s0, side="right"))
-            p0 = np.array([np.interp(s0, cs, pts[:, 0]), np.interp(s0, cs, pts[:, 1])])
+            p0 = points_at_arc_lengths(pts, cs, s0)
             pts = np.concatenate([p0[None], pts[i0:]], axis=0)
             lane_s0 = s0
         if parts and np.linalg.norm(pts[0] - parts[-1][-1]) < 1e-3:
             pts = pts[1:]
-        seg_len = float(np.sum(np.linalg.norm(np.diff(pts, axis=0), axis=1)))
+        seg_len = polyline_length_m(pts)
         if parts:
             seg_len += float(np.linalg.norm(pts[0] - parts[-1][-1]))
         segments.append(PathSegment(int(fid), s_acc, s_acc + seg_len, lane_s0))
@@ -194,10 +179,10 @@ def lane_change_polyline(m: SynthMap, from_fids: Sequence[int], to_fids: Sequenc
     """
     a_xy, a_seg = route_polyline(m, from_fids, start_s_m)
     b_xy, b_seg = route_polyline(m, to_fids, 0.0)
-    a = resample_polyline(a_xy, 0.25)
+    a = resample_distinct_by_step(a_xy, 0.25)
     sa = 0.25 * np.arange(a.shape[0])
     # correspondence: nearest point of b for every point of a (b is parallel to a near the change)
-    b = resample_polyline(b_xy, 0.25)
+    b = resample_distinct_by_step(b_xy, 0.25)
     s_end = change_start_m + change_length_m
     i_start = int(change_start_m / 0.25)
     i_end = min(int(np.ceil(s_end / 0.25)), a.shape[0] - 1)

@@ -59,7 +59,6 @@ def plan_route(m: SynthMap, start_fid: int, start_s_m: float, min_length_m: floa
             legs[-1].fids.append(cur)
             length += m.lanes[cur].length_m
             continue
-        options = usable_connectors(m, cur, light_connectors)
         if forced_next and cur in forced_next:
             nxt = int(forced_next[cur])
             legs[-1].fids.append(nxt)
@@ -67,58 +66,94 @@ def plan_route(m: SynthMap, start_fid: int, start_s_m: float, min_length_m: floa
             cur = nxt
             continue
         lane_s_here = start_s_m if cur == start_fid and len(legs) == 1 and len(legs[0].fids) == 1 else 0.0
-        lane = m.lanes[cur]
-        moved_over = False  # changed lanes for road works ahead
-        works = blocked.get(cur) if blocked else None
-        if works is not None and lane_s_here < works[0]:
-            free = sorted((f for f in m.adjacent_lanes(cur) if f is not None and f not in blocked),
-                          key=lambda f: not usable_connectors(m, f, light_connectors))  # lanes that lead on first
-            if free:  # road works ahead on this lane: change to the lane beside it as soon as possible
-                change_start[len(legs) - 1] = lane_s_here
-                legs.append(Leg([free[0]]))
-                cur = free[0]
-                options = usable_connectors(m, cur, light_connectors)
-                moved_over = True
-        # can we change lanes on this lane?
-        can_change = (lane.length_m - lane_s_here >= LANE_CHANGE_MIN_LANE_M
-                      and lane_max_curvature(m, cur) <= LANE_CHANGE_MAX_CURVATURE)
-        neighbours = [f for f in m.adjacent_lanes(cur) if f is not None] if can_change else []
-        neighbours = [f for f in neighbours if usable_connectors(m, f, light_connectors)]
-        my_turns = {m.lane_connectors[c].turn_type for c in options}
-        change_to = None
-        if moved_over:
-            neighbours = []
-        if neighbours:
-            for nb in neighbours:
-                nb_turns = {m.lane_connectors[c].turn_type for c in usable_connectors(m, nb, light_connectors)}
-                extra = [t for t in nb_turns - my_turns if weights.get(t, 0.0) > 0]
-                if extra and rng.random() < p_needed_change:
-                    change_to = nb
-                    break
-            if change_to is None and rng.random() < p_voluntary_change:
-                change_to = neighbours[int(rng.integers(len(neighbours)))]
-        if change_to is not None:
-            change_start[len(legs) - 1] = lane_s_here + 0.15 * (lane.length_m - lane_s_here)
-            legs.append(Leg([change_to]))
-            cur = change_to
-            options = usable_connectors(m, cur, light_connectors)
-            my_turns_new = {m.lane_connectors[c].turn_type for c in options}
-            new_only = [c for c in options if m.lane_connectors[c].turn_type in my_turns_new - my_turns]
-            if new_only:
-                options = new_only
+        # a lane change (for road works ahead, for a turn, or voluntary) may start a new leg here
+        cur, options = _change_lanes(m, rng, cur, lane_s_here, legs, change_start, light_connectors, weights,
+                                     p_voluntary_change, p_needed_change, blocked)
         if avoid_revisits:
             seen = {f for leg in legs for f in leg.fids}
             options = [c for c in options if m.lane_connectors[c].entry_lane_fid not in seen] or options
         if not options:
             break
-        w = np.array([weights.get(m.lane_connectors[c].turn_type, 0.0) for c in options], dtype=np.float64)
-        if w.sum() <= 0:
-            w = np.ones(len(options))
-        nxt = int(options[int(rng.choice(len(options), p=w / w.sum()))])
+        nxt = _draw_connector(m, rng, options, weights)
         legs[-1].fids.append(nxt)
         length += m.lane_connectors[nxt].length_m
         cur = nxt
     return legs, change_start
+
+
+def _change_lanes(m: SynthMap, rng: np.random.Generator, cur: int, lane_s_here: float, legs: List[Leg],
+                  change_start: Dict[int, float], light_connectors: set, weights: Dict[str, float],
+                  p_voluntary_change: float, p_needed_change: float,
+                  blocked: Optional[Dict[int, Tuple[float, float]]]) -> Tuple[int, List[int]]:
+    """On lane ``cur`` (reached at ``lane_s_here`` [m]): change to the lane beside it for road works ahead, else
+    draw a lane change (needed for a turn only the neighbour has, or voluntary); a change appends a leg to
+    ``legs`` and its start to ``change_start``.
+
+    :return: (the lane the plan goes on from, the connectors it may take there: after a drawn change those of
+        the turns only the new lane has, where there are any).
+    """
+    options = usable_connectors(m, cur, light_connectors)
+    free = _free_lane_before_works(m, cur, lane_s_here, blocked, light_connectors)
+    if free is not None:  # road works ahead on this lane: change to the lane beside it as soon as possible
+        change_start[len(legs) - 1] = lane_s_here
+        legs.append(Leg([free]))
+        return free, usable_connectors(m, free, light_connectors)
+    lane = m.lanes[cur]
+    my_turns = {m.lane_connectors[c].turn_type for c in options}
+    change_to = _draw_lane_change(m, rng, cur, lane_s_here, my_turns, light_connectors, weights,
+                                  p_voluntary_change, p_needed_change)
+    if change_to is None:
+        return cur, options
+    change_start[len(legs) - 1] = lane_s_here + 0.15 * (lane.length_m - lane_s_here)
+    legs.append(Leg([change_to]))
+    options = usable_connectors(m, change_to, light_connectors)
+    my_turns_new = {m.lane_connectors[c].turn_type for c in options}
+    new_only = [c for c in options if m.lane_connectors[c].turn_type in my_turns_new - my_turns]
+    return change_to, new_only or options
+
+
+def _free_lane_before_works(m: SynthMap, cur: int, lane_s_here: float,
+                            blocked: Optional[Dict[int, Tuple[float, float]]], light_connectors: set
+                            ) -> Optional[int]:
+    """The lane beside ``cur`` to change to when road works lie ahead on ``cur`` (lanes that lead on first);
+    None when there are none ahead, or no free lane beside it."""
+    works = blocked.get(cur) if blocked else None
+    if works is None or not lane_s_here < works[0]:
+        return None
+    free = sorted((f for f in m.adjacent_lanes(cur) if f is not None and f not in blocked),
+                  key=lambda f: not usable_connectors(m, f, light_connectors))  # lanes that lead on first
+    return free[0] if free else None
+
+
+def _draw_lane_change(m: SynthMap, rng: np.random.Generator, cur: int, lane_s_here: float, my_turns: set,
+                      light_connectors: set, weights: Dict[str, float], p_voluntary_change: float,
+                      p_needed_change: float) -> Optional[int]:
+    """The lane beside ``cur`` to change to, drawn: with ``p_needed_change`` one offering a wanted turn that
+    ``cur`` (turns ``my_turns``) lacks, else with ``p_voluntary_change`` any; None for none (or where a change
+    does not fit: short or bent lanes)."""
+    lane = m.lanes[cur]
+    can_change = (lane.length_m - lane_s_here >= LANE_CHANGE_MIN_LANE_M
+                  and lane_max_curvature(m, cur) <= LANE_CHANGE_MAX_CURVATURE)
+    neighbours = [f for f in m.adjacent_lanes(cur) if f is not None] if can_change else []
+    neighbours = [f for f in neighbours if usable_connectors(m, f, light_connectors)]
+    if not neighbours:
+        return None
+    for nb in neighbours:
+        nb_turns = {m.lane_connectors[c].turn_type for c in usable_connectors(m, nb, light_connectors)}
+        extra = [t for t in nb_turns - my_turns if weights.get(t, 0.0) > 0]
+        if extra and rng.random() < p_needed_change:
+            return nb
+    if rng.random() < p_voluntary_change:
+        return neighbours[int(rng.integers(len(neighbours)))]
+    return None
+
+
+def _draw_connector(m: SynthMap, rng: np.random.Generator, options: List[int], weights: Dict[str, float]) -> int:
+    """One of the connectors ``options``, drawn with the weights of their turn types (uniform where all are 0)."""
+    w = np.array([weights.get(m.lane_connectors[c].turn_type, 0.0) for c in options], dtype=np.float64)
+    if w.sum() <= 0:
+        w = np.ones(len(options))
+    return int(options[int(rng.choice(len(options), p=w / w.sum()))])
 
 
 def entry_into_long_lane(m: SynthMap, rng: np.random.Generator, min_length_m: float, max_curvature: float,

@@ -23,6 +23,7 @@ from typing import List, Optional, Tuple
 
 import numpy as np
 
+from nuplan_pidimt.geometry import planar
 from nuplan_pidimt.synth.map_model import SynthMap
 from nuplan_pidimt.synth.maps import geometry as geo
 from nuplan_pidimt.synth.traffic.planning import LANE_CHANGE_MAX_CURVATURE, entry_into_long_lane
@@ -97,10 +98,10 @@ def works_objects(m: SynthMap, closure: Closure, cfg: RoadWorks) -> List[Tuple[s
     while s <= closure.end_m + 1e-9:
         u = min(1.0, (s - closure.start_m) / cfg.taper_m)
         lateral = towards_free * edge * (2.0 * u - 1.0)  # outer edge -> the free lane's side
-        p, h = geo.point_at_s(lane.baseline, s)
+        p, h = planar.point_at_arc_length(lane.baseline, s)
         xy = p + lateral * geo.left_normal(h)
         out.append(("traffic_cone", CONE_SIZE_M, float(xy[0]), float(xy[1]), h))
         s += cfg.cone_spacing_m
-    p, h = geo.point_at_s(lane.baseline, min(closure.start_m + cfg.taper_m + 2.0, closure.end_m))
-    out.append(("barrier", BARRIER_SIZE_M, float(p[0]), float(p[1]), geo.wrap_angle(h + 0.5 * math.pi)))
+    p, h = planar.point_at_arc_length(lane.baseline, min(closure.start_m + cfg.taper_m + 2.0, closure.end_m))
+    out.append(("barrier", BARRIER_SIZE_M, float(p[0]), float(p[1]), planar.wrap_angle_float(h + 0.5 * math.pi)))
     return out

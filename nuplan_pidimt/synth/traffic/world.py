@@ -359,20 +359,39 @@ class SimVehicle:
         return (v_t - self.v) / STOP_TAU_S
 
     def decide(self, t_s: float) -> Tuple[float, int]:
-        """Desired acceleration [m/s^2] and binding-constraint code for this step."""
-        w = self.world
-        p = self.params
+        """Desired acceleration [m/s^2] and binding-constraint code for this step: the lowest of the free-road
+        term and the terms of every constraint (ties keep the earlier one)."""
         v0 = self.path.value_at(self.v_cap, self.s + 1.0)
-        best = self._free(v0)
-        reason = R_FREE
+        best, reason = self._free(v0), R_FREE
         front = self.s + self.front_m
         # 1. leaders (same lane, or changing into it)
-        lead_gap, lead_v = w.leader_of(self)
-        if lead_gap is not None:
-            acc = self._idm(lead_gap, lead_v, v0, p.min_gap_m)
-            if acc < best:
-                best, reason = acc, R_LEAD
+        best, reason = _tighter(best, reason, self._leader_term(v0))
         # 2. controlled connectors ahead
+        best, reason = _tighter(best, reason, self._control_term(front, v0, t_s))
+        # 3. crosswalks with pedestrians
+        for term in self._crosswalk_terms(front, v0):
+            best, reason = _tighter(best, reason, term)
+        # 4. lane change still pending / end of path
+        pending = self.leg_index + 1 < len(self.legs)
+        best, reason = _tighter(best, reason, self._path_end_term(front, v0, pending))
+        # 5. road works closing a lane ahead (a stopped obstacle where they start)
+        if self.world.blocked:
+            best, reason = _tighter(best, reason, (self._works_term(v0, front), R_LANE_CHANGE if pending else R_LEAD))
+        # 6. scripted slow-downs (dense traffic; the reason stays the one binding before)
+        if self.speed_events:
+            best, reason = _tighter(best, reason, (self._event_term(t_s), None))
+        return best, reason
+
+    def _leader_term(self, v0: float) -> Optional[Tuple[float, int]]:
+        """IDM following the nearest vehicle ahead (None when there is none)."""
+        lead_gap, lead_v = self.world.leader_of(self)
+        if lead_gap is None:
+            return None
+        return self._idm(lead_gap, lead_v, v0, self.params.min_gap_m), R_LEAD
+
+    def _control_term(self, front: float, v0: float, t_s: float) -> Optional[Tuple[float, int]]:
+        """Stop before the first controlled connector ahead it may not enter (with the reason); None when it may
+        go on. Releases the connectors passed and commits to those it enters."""
         for cp in self.controls:
             if cp.s_end_m < self.s - self.rear_m:
                 self.reserved.discard(cp.fid)
@@ -383,44 +402,34 @@ class SimVehicle:
             dist = cp.s_m - front
             if dist > 80.0:
                 break
-            allowed, why = w.may_enter(self, cp, dist, t_s)
+            allowed, why = self.world.may_enter(self, cp, dist, t_s)
             if allowed and dist < 0.3:
                 self.committed.add(cp.fid)
                 continue
             if not allowed:
-                acc = self._stop_term(cp.s_m - (1.2 if cp.kind == "stop" else 0.5), v0)
-                if acc < best:
-                    best, reason = acc, why
-                break  # nothing beyond a closed stop line matters
-        # 3. crosswalks with pedestrians
+                # nothing beyond a closed stop line matters
+                return self._stop_term(cp.s_m - (1.2 if cp.kind == "stop" else 0.5), v0), why
+        return None
+
+    def _crosswalk_terms(self, front: float, v0: float) -> List[Tuple[float, int]]:
+        """Stops before the crosswalks ahead (within 60 m, not yet entered) that pedestrians are on."""
+        out = []
         for fid, s_in, s_out in self.crosswalk_spans:
             if s_out < self.s - self.rear_m or s_in - front > 60.0:
                 continue
             if front > s_in - 0.3:
                 continue  # already on it: clear it
-            if w.crosswalk_busy(fid):
-                acc = self._stop_term(s_in - CROSSWALK_STOP_GAP_M, v0)
-                if acc < best:
-                    best, reason = acc, R_PEDESTRIAN
-        # 4. lane change still pending / end of path
-        pending = self.leg_index + 1 < len(self.legs)
+            if self.world.crosswalk_busy(fid):
+                out.append((self._stop_term(s_in - CROSSWALK_STOP_GAP_M, v0), R_PEDESTRIAN))
+        return out
+
+    def _path_end_term(self, front: float, v0: float, pending: bool) -> Optional[Tuple[float, int]]:
+        """Stop at the end of the path within 80 m when a lane change is still ``pending`` there (or for the ego,
+        whose plan must not run out); None otherwise."""
         if (pending or self.is_ego) and self.path.length_m - front < 80.0:
             s_end = self.path.length_m - (3.0 if pending else 0.5)
-            acc = self._stop_term(s_end, v0)
-            if acc < best:
-                best = acc
-                reason = R_LANE_CHANGE if self.leg_index + 1 < len(self.legs) else R_END
-        # 5. road works closing a lane ahead (a stopped obstacle where they start)
-        if w.blocked:
-            acc = self._works_term(v0, front)
-            if acc is not None and acc < best:
-                best, reason = acc, (R_LANE_CHANGE if pending else R_LEAD)
-        # 6. scripted slow-downs (dense traffic)
-        if self.speed_events:
-            acc = self._event_term(t_s)
-            if acc is not None and acc < best:
-                best = acc
-        return best, reason
+            return self._stop_term(s_end, v0), (R_LANE_CHANGE if pending else R_END)
+        return None
 
     def _works_term(self, v0: float, front: float) -> Optional[float]:
         """Stop before road works on a lane the path still runs along where they start (None when none ahead)."""
@@ -689,32 +698,49 @@ class World:
         """Whether ``veh`` may enter connector ``cp`` now, else the reason code of the stop."""
         v = veh.v
         reserve_dist = v * v / (2.0 * veh.params.b_comf_mps2) + 6.0 + v
-        if cp.kind == "light":
-            status = self.light(cp.fid)  # 0 green, 1 yellow, 2 red
-            if status != 0:
-                needed = v * v / (2.0 * max(dist_m, 0.05))
-                if not (needed > (YELLOW_GO_DECEL_MPS2 if status == 1 else 4.5) and dist_m < 25.0):
-                    veh.reserved.discard(cp.fid)
-                    return False, R_LIGHT
-        elif cp.kind == "stop":
-            if v < 0.3 and dist_m < 4.0:
-                veh.stopped_since.setdefault(cp.fid, t_s)
-            since = veh.stopped_since.get(cp.fid)
-            if since is None or t_s - since < 1.0:
-                return False, R_STOP_SIGN
-            # first come, first served among vehicles waiting at conflicting stop lines
-            for other in self.vehicles:
-                if other is veh or not other.active:
-                    continue
-                for c in self.conflicts.get(cp.fid, ()):
-                    t_other = other.stopped_since.get(c)
-                    if t_other is not None and t_other < since and c not in other.committed and \
-                            any(q.fid == c and q.s_end_m > other.s for q in other.controls):
-                        return False, R_STOP_SIGN
+        if cp.kind == "light" and not self._light_lets_in(veh, cp, dist_m):
+            return False, R_LIGHT
+        if cp.kind == "stop" and self._must_wait_at_stop(veh, cp, dist_m, t_s):
+            return False, R_STOP_SIGN
         if dist_m > reserve_dist:
             return True, R_FREE
         if cp.fid in veh.reserved:
             return True, R_FREE
+        return self._reserve(veh, cp)
+
+    def _light_lets_in(self, veh: SimVehicle, cp: ControlPoint, dist_m: float) -> bool:
+        """Green, or yellow / red too close to stop comfortably (within 25 m); else the reservation is dropped."""
+        status = self.light(cp.fid)  # 0 green, 1 yellow, 2 red
+        if status == 0:
+            return True
+        v = veh.v
+        needed = v * v / (2.0 * max(dist_m, 0.05))
+        if needed > (YELLOW_GO_DECEL_MPS2 if status == 1 else 4.5) and dist_m < 25.0:
+            return True
+        veh.reserved.discard(cp.fid)
+        return False
+
+    def _must_wait_at_stop(self, veh: SimVehicle, cp: ControlPoint, dist_m: float, t_s: float) -> bool:
+        """At a stop sign: not yet stopped there for 1 s, or another vehicle stopped earlier at a conflicting stop
+        line and has not gone yet (first come, first served)."""
+        if veh.v < 0.3 and dist_m < 4.0:
+            veh.stopped_since.setdefault(cp.fid, t_s)
+        since = veh.stopped_since.get(cp.fid)
+        if since is None or t_s - since < 1.0:
+            return True
+        # first come, first served among vehicles waiting at conflicting stop lines
+        for other in self.vehicles:
+            if other is veh or not other.active:
+                continue
+            for c in self.conflicts.get(cp.fid, ()):
+                t_other = other.stopped_since.get(c)
+                if t_other is not None and t_other < since and c not in other.committed and \
+                        any(q.fid == c and q.s_end_m > other.s for q in other.controls):
+                    return True
+        return False
+
+    def _reserve(self, veh: SimVehicle, cp: ControlPoint) -> Tuple[bool, int]:
+        """Reserve connector ``cp`` for ``veh`` unless another vehicle holds a conflicting one (then yield)."""
         for c in self.conflicts.get(cp.fid, ()):
             for other in self.vehicles:
                 if other is not veh and other.active and c in other.reserved:
@@ -876,15 +902,8 @@ def connector_conflicts(m: SynthMap) -> Dict[int, Set[int]]:
     for c in conns:
         groups.setdefault(c.intersection_fid, []).append(c)
     for key, group in groups.items():
-        if key is None:
-            continue
-        for i, a in enumerate(group):
-            for b in group[i + 1:]:
-                if a.exit_lane_fid == b.exit_lane_fid:
-                    continue
-                if a.entry_lane_fid == b.entry_lane_fid or lines[a.fid].intersects(lines[b.fid]):
-                    out.setdefault(a.fid, set()).add(b.fid)
-                    out.setdefault(b.fid, set()).add(a.fid)
+        if key is not None:
+            _add_crossing_conflicts(group, lines, out)
     for fids in by_entry.values():
         for i, a in enumerate(fids):
             for b in fids[i + 1:]:
@@ -892,6 +911,26 @@ def connector_conflicts(m: SynthMap) -> Dict[int, Set[int]]:
                     out.setdefault(a, set()).add(b)
                     out.setdefault(b, set()).add(a)
     return out
+
+
+def _add_crossing_conflicts(group: List[LaneConnector], lines: Dict[int, object], out: Dict[int, Set[int]]) -> None:
+    """Add to ``out`` the pairs of connectors of one intersection (``group``) that leave different lanes and
+    enter the same lane or whose swept areas ``lines`` overlap."""
+    for i, a in enumerate(group):
+        for b in group[i + 1:]:
+            if a.exit_lane_fid == b.exit_lane_fid:
+                continue
+            if a.entry_lane_fid == b.entry_lane_fid or lines[a.fid].intersects(lines[b.fid]):
+                out.setdefault(a.fid, set()).add(b.fid)
+                out.setdefault(b.fid, set()).add(a.fid)
+
+
+def _tighter(best: float, reason: int, term: Optional[Tuple[Optional[float], Optional[int]]]) -> Tuple[float, int]:
+    """The binding one of acceleration ``best`` [m/s^2] (reason code ``reason``) and ``term`` (acceleration,
+    reason): ``term`` where its acceleration is lower (a reason of None keeps ``reason``), else ``best``."""
+    if term is None or term[0] is None or not term[0] < best:
+        return best, reason
+    return term[0], reason if term[1] is None else term[1]
 
 
 class Pedestrian:

@@ -17,9 +17,10 @@ replaces the profile by the closest one that
   bounds exactly. With
   ``onset_max_jerk_mps3`` the onset jerks are also bounded the same way (a jerk beyond it is pinned to it).
 
-The smoother knows nothing about obstacles: braking later is only safe where nothing is in the way, so
-:func:`~nuplan_pidimt.inference.sample_plans` keeps the eased plan only where the collision constraint, with
-``accept_headway_s`` more headway, finds it clear, and uses the un-eased plan's constrained version otherwise.
+The smoother knows nothing about obstacles: braking later is only safe where nothing is in the way, so the
+post-processing (:mod:`nuplan_pidimt.postprocess.pipeline`, stage 3) keeps the eased plan only where the collision
+constraint, with ``accept_headway_s`` more headway, finds it clear, and uses the un-eased plan's constrained version
+otherwise.
 
 With exact integration of constant jerk, ``s = s_free + M u`` where ``s_free_k = v0 t_k + a0 t_k^2 / 2`` and
 ``M[k, i] = (tau^3 - max(tau - dt, 0)^3) / 6``, ``tau = t_k - t_i`` (> 0). Minimising
@@ -37,8 +38,8 @@ import torch
 from torch import Tensor
 
 from nuplan_pidimt.config import FeatureConfig, SpeedSmoothingConfig
-from nuplan_pidimt.physics.collision import retime
-from nuplan_pidimt.physics.phnn import path_arclength, place_on_path
+from nuplan_pidimt.geometry.path import path_arclength, place_on_path
+from nuplan_pidimt.postprocess.collision import retime
 from nuplan_pidimt.schema import EgoChannel
 
 _PIN_WEIGHT = 1.0e4  # weight of a frame pinned to a bound on its arc length (tracking weight of the others: 1)

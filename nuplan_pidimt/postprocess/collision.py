@@ -56,7 +56,7 @@ import torch
 from torch import Tensor
 
 from nuplan_pidimt.config import CollisionGuidanceConfig, FeatureConfig
-from nuplan_pidimt.physics.phnn import path_arclength, place_on_path, unit_vector
+from nuplan_pidimt.geometry.path import path_arclength, place_on_path, unit_vector
 from nuplan_pidimt.schema import AgentChannel, StaticChannel
 
 

@@ -29,9 +29,9 @@ import numpy as np
 
 from nuplan_pidimt.config import CarriagewayConfig, FeatureConfig
 from nuplan_pidimt.features.builder import lanes_in_range
-from nuplan_pidimt.features.geometry import points_to_local, wrap_angle
 from nuplan_pidimt.features.raw import MapLane, RawScene
 from nuplan_pidimt.features.route_frame import RouteFrame, RouteFrameConfig
+from nuplan_pidimt.geometry.planar import points_to_local, wrap_angle
 
 _MIN_DS_M = 0.05  # [m] slope differences over shorter station gaps are taken as zero (a standing plan)
 

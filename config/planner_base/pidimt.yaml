@@ -1,0 +1,1 @@
+../../nuplan_pidimt/config_pkg/planner_base/pidimt.yaml
