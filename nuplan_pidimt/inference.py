@@ -101,7 +101,7 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
     :param fast: the inference fast path (default): with a model that has ``prepare_steps`` (PiDiMT), a fast
         context whose conditioning is computed once for all solver times (:mod:`nuplan_pidimt.model.pidimt`),
         and the collision constraint's scene work shared by all its passes. Same plans as ``fast=False`` (the
-        reference path) to float rounding (``tests/test_fast_path.py``).
+        reference path) to float rounding (``tests/model/test_fast_path.py``).
     """
     cfg = model.cfg
     steps, temperature, order = _sampler_settings(cfg, steps, temperature, order)

@@ -27,7 +27,7 @@ block and step; the attention biases of the token and memory masks are built onc
 :meth:`~nuplan_pidimt.model.dimt.DiMTBlock.forward_inference` (Mamba and MoE inference paths). A step whose
 time was not prepared computes its conditioning as the reference does. The reference path (``fast=False``,
 training, and every call that does not ask) is unchanged; the two give the same outputs to float rounding
-(``tests/test_fast_path.py``).
+(``tests/model/test_fast_path.py``).
 
 Glossary: B batch, N decoded agents, T future steps, M memory tokens, d width, S solver times.
 """
@@ -289,7 +289,7 @@ class PiDiMT(nn.Module):
 
         On CPU it fuses the many small operations of a batch-1 step and of the encoder's Mixer and fusion layers
         (needs a C++ compiler; the first calls of each new shape compile, tens of seconds). Same function to float
-        rounding (``tests/test_fast_path.py``).
+        rounding (``tests/model/test_fast_path.py``).
         ``enabled=False`` goes back to eager. Extra keyword arguments go to ``torch.compile`` (default
         ``dynamic=False``).
         """

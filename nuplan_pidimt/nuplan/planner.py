@@ -136,6 +136,8 @@ class PiDiMTPlannerConfig:
     smoothing_window: int = 3  # [steps] moving average over finite-difference velocities / accelerations
     route_search_depth: int = 8  # [edges] route correction BFS limit
     num_threads: Optional[int] = None  # torch intra-op threads (None: leave torch's setting alone)
+    fast_path: bool = True  # sample_plans' inference fast path (False: the reference path; the same plans)
+    torch_compile: bool = False  # the fast path's steps and encoder through torch.compile (compiles on the first steps)
     # keep the network's plan, neighbour predictions and refinement proposals per step in planner.debug_record
     # (the simulation log pickles the planner: `pidimt render` draws them)
     debug_record: bool = False
@@ -172,6 +174,10 @@ class PiDiMTPlannerConfig:
         check_number(own, "smoothing_window", self.smoothing_window, 1, integer=True)
         check_number(own, "route_search_depth", self.route_search_depth, 1, integer=True)
         check_number(own, "num_threads", self.num_threads, 1, integer=True, optional=True)
+        check_bool(own, "fast_path", self.fast_path)
+        check_bool(own, "torch_compile", self.torch_compile)
+        if self.torch_compile and not self.fast_path:
+            raise ValueError(f"{own}.torch_compile compiles the fast path; it needs fast_path=true")
 
     @property
     def refine_enabled(self) -> bool:
@@ -362,6 +368,8 @@ class PiDiMTPlanner(AbstractPlanner):
             ckpt = load_checkpoint(path)
             self._model = build_model(ckpt, use_ema=True, device=self._device)
             self._features_cfg = self._model.cfg.features  # type: ignore[union-attr]
+            if self._cfg.torch_compile:
+                self._model.compile_inference()  # type: ignore[union-attr, operator]
             from nuplan_pidimt.postprocess.pipeline import PostProcessing
 
             # the plan post-processing, built once: collision constraint, speed smoothing, carriageway projection
@@ -440,7 +448,8 @@ class PiDiMTPlanner(AbstractPlanner):
             t0 = time.perf_counter()
             gen = torch.Generator(device="cpu").manual_seed(self._cfg.seed + int(current_input.iteration.index))
             out = sample_plans(self._model, batch, steps=self._cfg.solver_steps, temperature=self._cfg.temperature,
-                               generator=gen, use_phnn=self._cfg.use_phnn, post=self._post)
+                               generator=gen, use_phnn=self._cfg.use_phnn, post=self._post,
+                               fast=self._cfg.fast_path)
             plan = out.ego[0].detach().cpu().numpy().astype(np.float64)
             plan = self._post.project(plan, raw, frame)  # the carriageway projection: keep it on the route's lanes
             if frame is not None:  # route frame (s, d, relative heading) -> ego frame

@@ -1,5 +1,5 @@
 # Run-time settings every Pi-DiMT planner config starts from: the defaults of
-# nuplan_pidimt.nuplan.planner.PiDiMTPlannerConfig (tests/test_planner_configs.py checks they are the same). A planner
+# nuplan_pidimt.nuplan.planner.PiDiMTPlannerConfig (tests/nuplan_glue/test_planner_configs.py checks they are the same). A planner
 # config (config_pkg/planner/<name>.yaml) places this file under its own key with the defaults entry
 # `- /planner_base/pidimt@<name>` and lists only what differs. The model config (network, features) and the
 # normalisation statistics travel inside the checkpoint.
@@ -21,6 +21,9 @@ fallback_decel_mps2: 2.0    # [m/s^2] deceleration of the safe fallback trajecto
 smoothing_window: 3         # [steps] moving average of the finite-difference velocities / accelerations
 route_search_depth: 8       # [roadblock edges] route correction BFS limit (off-route start, gaps)
 num_threads: null           # torch intra-op CPU threads; null -> torch's default
+fast_path: true             # the inference fast path (false: the reference path, the same plans; docs/runtime.md)
+torch_compile: false        # the fast path through torch.compile (compiles on the first steps: tens of seconds on
+                            # a CPU; docs/runtime.md)
 collision_guidance:         # collision constraint on the sampled plan (nuplan_pidimt.postprocess.collision): delay
   enabled: true             # along the plan's own path until it clears what it runs into. Fields of
                             # CollisionGuidanceConfig override its defaults (margin_m: 1.0, max_accel_mps2: 2.0,

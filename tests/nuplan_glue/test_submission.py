@@ -1,6 +1,6 @@
 """Leaderboard submission without the devkit: the protobuf environment rule, start-up checks that need no devkit
 (port, maps, output folder), the entrypoint as a plain process (with a stand-in ``nuplan`` command), the image
-recipe. The end-to-end test with the devkit is tests/test_submission_devkit.py."""
+recipe. The end-to-end test with the devkit is tests/nuplan_glue/test_submission_devkit.py."""
 from __future__ import annotations
 
 import os
@@ -13,7 +13,7 @@ import pytest
 
 from nuplan_pidimt.nuplan import cli, submission
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 ENTRYPOINT = REPO / "submission" / "entrypoint.sh"
 DOCKERFILE = REPO / "submission" / "Dockerfile"
 PY = "PROTOCOL_BUFFERS_PYTHON_IMPLEMENTATION"

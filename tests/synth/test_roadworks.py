@@ -16,7 +16,7 @@ from nuplan_pidimt.synth.traffic.planning import plan_route
 from nuplan_pidimt.synth.traffic.roadworks import CONE_INSET_M, Closure, RoadWorks, works_objects
 from nuplan_pidimt.synth.traffic.world import DT_S, Leg
 
-from test_synth_dense import _car, _ego, _lane_s, _world, straight_road
+from tests.helpers.synth import add_car, add_ego, lane_s_m, make_world, straight_road
 
 WIDTH_M = 3.5
 START_M, END_M = 200.0, 260.0
@@ -42,31 +42,31 @@ def test_plan_changes_to_the_free_lane_before_the_works(road):
 
 def test_driver_changes_before_the_works_and_one_without_a_change_stops(road):
     m, (left, mid, right) = road
-    w = _world(m)
+    w = make_world(m)
     w.blocked = {mid: (START_M, END_M)}
     w.strict_leaders = True  # as in logs with road works: the queue at the cones is no leader of the free lane
-    ego = _ego(w, mid, 20.0, 15.0)
+    ego = add_ego(w, mid, 20.0, 15.0)
     ego.legs = [Leg([mid]), Leg([left])]
-    stuck = _car(w, mid, 120.0, 12.0)  # told nothing: drives on in its lane
+    stuck = add_car(w, mid, 120.0, 12.0)  # told nothing: drives on in its lane
     min_speed_ego = np.inf
     for k in range(int(40.0 / DT_S)):
         w.step(k * DT_S)
         for fid, ls in ego.occupancy():
             assert not (fid == mid and START_M - ego.front_m - 0.5 < ls < END_M), (k, ls)  # never in the works
-        assert _lane_s(stuck) + stuck.front_m <= START_M + 1e-6  # never past where they start
+        assert lane_s_m(stuck) + stuck.front_m <= START_M + 1e-6  # never past where they start
         min_speed_ego = min(min_speed_ego, ego.v)
     assert ego.lane_change_events and ego.lane_change_events[0][1:] == (mid, left)
     assert ego.current_fid() == left and min_speed_ego > 5.0  # changed in time, without stopping
-    assert stuck.v < 0.05 and START_M - 1.0 - 0.5 < _lane_s(stuck) + stuck.front_m  # waits at the cones
+    assert stuck.v < 0.05 and START_M - 1.0 - 0.5 < lane_s_m(stuck) + stuck.front_m  # waits at the cones
 
 
 def test_stopped_driver_squeezes_out_when_a_gap_comes(road):
     m, (left, mid, right) = road
-    w = _world(m)
+    w = make_world(m)
     w.blocked = {mid: (START_M, END_M)}
     w.strict_leaders = True
-    _ego(w, left, 20.0, 0.0, speed_factor=0.01)  # a parked ego far behind, out of the way
-    veh = _car(w, mid, START_M - 8.0, 0.0)  # already at the cones, standing
+    add_ego(w, left, 20.0, 0.0, speed_factor=0.01)  # a parked ego far behind, out of the way
+    veh = add_car(w, mid, START_M - 8.0, 0.0)  # already at the cones, standing
     veh.legs = [Leg([mid]), Leg([left])]
     for k in range(int(20.0 / DT_S)):
         w.step(k * DT_S)

@@ -4,7 +4,6 @@ split, and the default benchmark's bytes are unchanged (digests computed with th
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import math
 import os
@@ -16,7 +15,7 @@ import pytest
 import yaml
 
 from nuplan_pidimt.synth import map_model as mm
-from nuplan_pidimt.synth.benchmark import MANIFEST_NAME, generate_benchmark
+from nuplan_pidimt.synth.benchmark import generate_benchmark
 from nuplan_pidimt.synth.cli import main, parse_split_sizes
 from nuplan_pidimt.synth.maps import geometry as geo
 from nuplan_pidimt.synth.maps.build import MAPS_JSON_NAME, write_maps
@@ -25,8 +24,9 @@ from nuplan_pidimt.synth.maps.families import (FAMILIES, GEN_FAMILIES, TRAIN_FAM
 from nuplan_pidimt.synth.scenarios import LogConfig
 from nuplan_pidimt.synth.tags import CHALLENGE_TYPES
 
+from tests.helpers.synth import tree_digest
 # The default towns' checks, run here on every family's towns (pytest collects them with this module's `town`).
-from test_synth_map_geometry import (  # noqa: F401  (collected as tests of this module)
+from tests.helpers.town_checks import (  # noqa: F401  (collected as tests of this module)
     test_boundaries_consistent_and_shared, test_connectors_meet_their_lanes_end_to_end,
     test_coordinates_in_city_utm_frame, test_drivable_area_covers_lanes_and_connectors_with_margin,
     test_lane_graph_has_no_dead_ends_and_long_routes, test_lanes_and_roadblocks_do_not_overlap,
@@ -53,21 +53,6 @@ EXPECTED = {
 # before world families were added): the default maps of seed 0, and a tiny default benchmark.
 DEFAULT_MAPS_SEED0_SHA = "2276fe9e5cfdc9bc59266407f18395d6294bba1c75c586f4f5cf1c2335de480a"
 TINY_BENCH_SEED1_SHA = "8e4df425b329c2fa17be2289a4c62f3bbe4831caa05deb7452b72f675285e5ca"
-
-
-def tree_digest(root: str) -> str:
-    """sha256 over (relative path, bytes) of every file under ``root`` in sorted order, the manifest of what was
-    written excepted (added after the digests above were taken); the synth tests' one digest."""
-    h = hashlib.sha256()
-    for d, _, names in sorted(os.walk(root)):
-        for n in sorted(names):
-            p = os.path.join(d, n)
-            if os.path.relpath(p, root) == MANIFEST_NAME:
-                continue
-            h.update(os.path.relpath(p, root).encode())
-            with open(p, "rb") as f:
-                h.update(f.read())
-    return h.hexdigest()
 
 
 _TOWNS = [(f, s) for f in FAMILIES if f != "grid" for s in SEEDS]

@@ -15,54 +15,16 @@ from nuplan_pidimt.synth.benchmark import generate_benchmark, is_dense_log
 from nuplan_pidimt.synth.cli import main
 from nuplan_pidimt.synth.logdb import write_log_db
 from nuplan_pidimt.synth.maps import families as fam
-from nuplan_pidimt.synth.maps import geometry as geo
 from nuplan_pidimt.synth.scenarios import LogConfig, simulate_log
 from nuplan_pidimt.synth.tags import CHALLENGE_TYPES, ego_collisions
 from nuplan_pidimt.synth.traffic.dense import (DenseTraffic, add_dense_traffic, chain_ahead, chain_behind,
                                                platoon_gaps_m, start_speed_mps, walk_lane_graph)
-from nuplan_pidimt.synth.traffic.world import (DT_S, EGO_HEIGHT_M, EGO_LENGTH_M, EGO_REAR_AXLE_TO_CENTER_M,
-                                               EGO_WIDTH_M, CutIn, DriverParams, Leg, SimVehicle, SpeedEvent, World,
-                                               _iidm_accel)
+from nuplan_pidimt.synth.traffic.world import DT_S, CutIn, DriverParams, Leg, SimVehicle, SpeedEvent, _iidm_accel
 
-from test_synth_families import tree_digest
+from tests.helpers.synth import LIMIT_MPS, add_car, add_ego, lane_s_m, make_world, straight_road, tree_digest
 
 TINY = LogConfig(duration_s=30.0, warmup_s=2.0, num_scenes=10)
 TINY_DENSE = LogConfig(duration_s=30.0, warmup_s=2.0, num_scenes=10, dense=DenseTraffic())
-LIMIT_MPS = 25.0
-
-
-def straight_road(length_m: float = 2000.0, lanes: int = 2, width_m: float = 3.5):
-    """One roadblock of ``lanes`` parallel straight lanes along +x (no junction); lane fids leftmost first."""
-    m = mm.SynthMap("straight", "us-ma-boston", "t", 32619)
-    b = fam._Builder(m, width_m, 1.0)
-    cl = geo.straight(np.array([0.0, 0.0]), 0.0, length_m, 1.0)
-    c_off, b_off = fam._lane_offsets(lanes, width_m, 0.0)
-    _, fids = b.roadblock([geo.offset(cl, o) for o in c_off], [geo.offset(cl, o) for o in b_off], LIMIT_MPS)
-    return m, fids
-
-
-def _world(m):
-    return World(m, np.random.default_rng(0), {}, 0)
-
-
-def _ego(w, lane, s_m, v_mps, **params):
-    p = dict(speed_factor=0.95, headway_s=1.5, min_gap_m=3.0, jerk_max_mps3=2.0, jerk_emergency_mps3=3.5)
-    p.update(params)
-    ego = SimVehicle(w, 0, "vehicle", EGO_LENGTH_M, EGO_WIDTH_M, EGO_HEIGHT_M, [Leg([lane])], s_m, v_mps,
-                     DriverParams(**p), is_ego=True, ref_to_center_m=EGO_REAR_AXLE_TO_CENTER_M)
-    w.vehicles.append(ego)
-    return ego
-
-
-def _car(w, lane, s_m, v_mps, **params):
-    veh = SimVehicle(w, len(w.vehicles), "vehicle", 4.6, 1.9, 1.5, [Leg([lane])], s_m, v_mps,
-                     DriverParams(**params))
-    w.vehicles.append(veh)
-    return veh
-
-
-def _lane_s(veh):
-    return veh.occupancy()[0][1]
 
 
 def _run(w, seconds):
@@ -108,19 +70,19 @@ def test_iidm_keeps_s0_plus_v_t_and_plain_idm_does_not():
     # a follower behind a leader at a steady 20 m/s settles at s0 + v T = 2.5 + 20 * 1.2 = 26.5 m
     for iidm, lo, hi in ((True, 26.0, 27.0), (False, 32.0, 60.0)):
         m, (l0, _) = straight_road(3000.0)
-        w = _world(m)
-        lead = _car(w, l0, 300.0, 20.0, speed_factor=0.8)  # 0.8 x 25 m/s
-        follow = _car(w, l0, 260.0, 20.0, speed_factor=0.96, headway_s=1.2, min_gap_m=2.5, iidm=iidm)
+        w = make_world(m)
+        lead = add_car(w, l0, 300.0, 20.0, speed_factor=0.8)  # 0.8 x 25 m/s
+        follow = add_car(w, l0, 260.0, 20.0, speed_factor=0.96, headway_s=1.2, min_gap_m=2.5, iidm=iidm)
         _run(w, 60.0)
-        gap = _lane_s(lead) - lead.rear_m - _lane_s(follow) - follow.front_m
+        gap = lane_s_m(lead) - lead.rear_m - lane_s_m(follow) - follow.front_m
         assert lo < gap < hi, (iidm, gap)
         assert follow.v == pytest.approx(20.0, abs=0.05)
 
 
 def test_braking_lead_event():
     m, (l0, _) = straight_road(3000.0)
-    w = _world(m)
-    veh = _car(w, l0, 100.0, 20.0, speed_factor=0.8)
+    w = make_world(m)
+    veh = add_car(w, l0, 100.0, 20.0, speed_factor=0.8)
     veh.speed_events = [SpeedEvent(t0_s=3.0, decel_mps2=3.0, speed_frac=0.5, hold_s=2.0)]
     speeds, accels = [], []
     for k in range(int(20.0 / DT_S)):
@@ -141,9 +103,9 @@ def test_braking_lead_event():
 
 def test_cut_in_enters_the_ego_lane_ahead_within_the_gap():
     m, (l0, l1) = straight_road()
-    w = _world(m)
-    ego = _ego(w, l1, 50.0, 22.0)
-    cutter = _car(w, l0, 120.0, 20.0, speed_factor=0.8, lane_change_s=3.0)  # ahead, slower: the ego closes up
+    w = make_world(m)
+    ego = add_ego(w, l1, 50.0, 22.0)
+    cutter = add_car(w, l0, 120.0, 20.0, speed_factor=0.8, lane_change_s=3.0)  # ahead, slower: the ego closes up
     plan = CutIn(target_idx=0, headway_s=(0.6, 1.2), not_before_s=2.0)
     w.cut_in_plan = plan
     min_gap = math.inf
@@ -169,9 +131,9 @@ def test_cut_in_enters_the_ego_lane_ahead_within_the_gap():
 def test_cut_in_waits_for_the_window():
     """A car far ahead in the next lane, as fast as the ego, never comes into the window: no cut-in."""
     m, (l0, l1) = straight_road()
-    w = _world(m)
-    _ego(w, l1, 50.0, 20.0, speed_factor=0.8)
-    _car(w, l0, 200.0, 20.0, speed_factor=0.8)
+    w = make_world(m)
+    add_ego(w, l1, 50.0, 20.0, speed_factor=0.8)
+    add_car(w, l0, 200.0, 20.0, speed_factor=0.8)
     w.cut_in_plan = CutIn(target_idx=0, headway_s=(0.6, 1.2))
     _run(w, 20.0)
     assert not w.cut_ins and w.cut_in_plan is not None
@@ -181,8 +143,8 @@ def test_cut_in_waits_for_the_window():
 
 def test_platoons_placed_at_the_drawn_headways():
     m, (l0, l1) = straight_road(3000.0)
-    w = _world(m)
-    ego = _ego(w, l1, 400.0, 0.0)
+    w = make_world(m)
+    ego = add_ego(w, l1, 400.0, 0.0)
     rng = np.random.default_rng(4)
 
     def add_vehicle(lane, s, *, dims, v_mps, tune, forced=None, legs=None, change_start=None, min_sep_m=0.0):
@@ -201,14 +163,14 @@ def test_platoons_placed_at_the_drawn_headways():
     # ahead: each gap is its follower's s0 + v T (the ego's first), so every time headway lies in T + s0 / v
     chain = [ego] + [w.vehicles[i] for i in info.ahead]
     for follower, leader in zip(chain[:-1], chain[1:]):
-        gap = (_lane_s(leader) - leader.rear_m) - (_lane_s(follower) + follower.front_m)
+        gap = (lane_s_m(leader) - leader.rear_m) - (lane_s_m(follower) + follower.front_m)
         assert gap == pytest.approx(follower.params.min_gap_m + v * follower.params.headway_s, abs=1e-6)
         assert 1.0 <= (gap - follower.params.min_gap_m) / v <= 2.0
     chain = [ego] + [w.vehicles[i] for i in info.behind]
     for leader, follower in zip(chain[:-1], chain[1:]):
-        gap = (_lane_s(leader) - leader.rear_m) - (_lane_s(follower) + follower.front_m)
+        gap = (lane_s_m(leader) - leader.rear_m) - (lane_s_m(follower) + follower.front_m)
         assert gap == pytest.approx(follower.params.min_gap_m + v * follower.params.headway_s, abs=1e-6)
-    assert all(abs(_lane_s(w.vehicles[i]) - 400.0) <= cfg.platoon_reach_m for i in info.ahead + info.behind)
+    assert all(abs(lane_s_m(w.vehicles[i]) - 400.0) <= cfg.platoon_reach_m for i in info.ahead + info.behind)
     assert all(w.vehicles[i].params.iidm for i in info.ahead + info.behind + info.beside) and ego.params.iidm
     assert {w.vehicles[i].current_fid() for i in info.beside} == {l0}
     # the platoon drives on (no disturbance): after 20 s no follower is closer than its own headway T, and a
@@ -216,7 +178,7 @@ def test_platoons_placed_at_the_drawn_headways():
     _run(w, 20.0)
     for follower, leader in zip([ego] + [w.vehicles[i] for i in info.ahead[:-1]],
                                 [w.vehicles[i] for i in info.ahead]):
-        gap = (_lane_s(leader) - leader.rear_m) - (_lane_s(follower) + follower.front_m)
+        gap = (lane_s_m(leader) - leader.rear_m) - (lane_s_m(follower) + follower.front_m)
         assert gap / follower.v >= follower.params.headway_s
         if leader.params.speed_factor <= follower.params.speed_factor:
             assert gap / follower.v <= follower.params.headway_s + (follower.params.min_gap_m + 0.5) / follower.v

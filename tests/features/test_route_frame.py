@@ -6,25 +6,16 @@ import pytest
 
 from nuplan_pidimt.config import FeatureConfig
 from nuplan_pidimt.features.builder import build_features, build_targets, lane_pieces, scene_frame, split_polyline
-from nuplan_pidimt.features.raw import EgoTrack, MapLane, ObjectFrame, RawFuture, RawScene
+from nuplan_pidimt.features.raw import EgoTrack, ObjectFrame, RawFuture, RawScene
 from nuplan_pidimt.features.route_frame import RouteFrame, reference_line
 from nuplan_pidimt.schema import AgentChannel, LaneChannel
 
-
-def straight(x0, x1, y, n=50):
-    x = np.linspace(x0, x1, n)
-    return np.stack([x, np.full(n, float(y))], axis=-1)
+from tests.helpers.roads import lane, straight
 
 
 def arc(radius, theta0, theta1, n=400, centre=(0.0, 0.0)):
     t = np.linspace(theta0, theta1, n)
     return np.stack([centre[0] + radius * np.cos(t), centre[1] + radius * np.sin(t)], axis=-1)
-
-
-def lane(lane_id, roadblock, centre, width=3.5):
-    d = np.gradient(centre, axis=0)
-    n = np.stack([-d[:, 1], d[:, 0]], axis=-1) / np.linalg.norm(d, axis=1, keepdims=True)
-    return MapLane(lane_id, roadblock, centre, centre + width / 2 * n, centre - width / 2 * n, 10.0)
 
 
 def ego_at(x, y, h, speed=5.0):

@@ -34,7 +34,7 @@ pd = pytest.importorskip("pandas")
 
 pytestmark = [pytest.mark.devkit, pytest.mark.slow]
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 ENTRYPOINT = REPO / "submission" / "entrypoint.sh"
 STEP_TIMES = REPO / "submission" / "step_times.py"
 PY = "PROTOCOL_BUFFERS_PYTHON_IMPLEMENTATION"

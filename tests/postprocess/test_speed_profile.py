@@ -144,13 +144,12 @@ def test_config_is_validated() -> None:
 
 
 def test_sample_plans_keeps_the_eased_plan_only_where_the_collision_pass_finds_it_clear() -> None:
-    from test_inference_plans import FEAT as TINY, StandIn, make_batch, tiny_cfg
-
     from nuplan_pidimt.config import CollisionGuidanceConfig
     from nuplan_pidimt.inference import sample_plans
     from nuplan_pidimt.model.pidimt import current_state
     from nuplan_pidimt.postprocess.collision import CollisionGuidance
-    from test_collision_guidance import EGO_L, OFFSET, lone_ego, put_cone
+    from tests.helpers.ego import EGO_L, OFFSET, lone_ego, put_cone
+    from tests.helpers.sampling import FEAT as TINY, StandIn, make_batch, tiny_cfg
 
     cfg = tiny_cfg(phnn=False)
     t_frames = TINY.future_steps  # 12 frames of 0.1 s

@@ -25,7 +25,7 @@ from nuplan_pidimt.postprocess.pipeline import PostProcessing
 from nuplan_pidimt.postprocess.speed_profile import SpeedSmoother
 from nuplan_pidimt.schema import random_batch
 
-CHECKPOINTS = Path(__file__).resolve().parents[1] / "checkpoints"
+CHECKPOINTS = Path(__file__).resolve().parents[2] / "checkpoints"
 PLAN_ATOL = 1e-3  # [m], [rad]: float rounding of the network (~1e-5 m measured) and what the projections make of it
 
 

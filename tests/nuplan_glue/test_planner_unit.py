@@ -150,6 +150,18 @@ def test_model_path_is_deterministic_per_seed(tmp_path, monkeypatch):
     np.testing.assert_array_equal(runs[3], runs[4])  # temperature 0 (the default): no noise, no seed dependence
     assert np.all(np.isfinite(runs[0])) and runs[0].shape == (81, 3)
 
+    # the reference path (fast_path=false) plans the same to float rounding; torch_compile compiles the model
+    compiled = []
+    monkeypatch.setattr(PiDiMT, "compile_inference", lambda self, *a, **k: compiled.append(self))
+    for fast_path, torch_compile in ((False, False), (True, True)):
+        p = PiDiMTPlanner(checkpoint_path=ckpt, device="cpu", seed=3, solver_steps=2, fast_path=fast_path,
+                          torch_compile=torch_compile)
+        p.initialize(init)
+        states = p.compute_trajectory(inp).get_sampled_trajectory()
+        plan = np.array([[s.rear_axle.x, s.rear_axle.y, s.rear_axle.heading] for s in states])
+        np.testing.assert_allclose(plan, runs[3], atol=1e-4)
+    assert len(compiled) == 1 and compiled[0] is p._model
+
 
 def test_one_mode_selects_model_and_refinement():
     """mode is the one switch: model (no refinement), model_refine, refine_only; the refinement's own mode follows
@@ -239,6 +251,9 @@ def test_sub_configs_are_typed_at_construction():
     ({"carriageway": {"edge_margin_m": float("nan")}}, "carriageway.*edge_margin_m"),
     ({"carriageway": {"margin_m": 0.1}}, "carriageway.*margin_m"),
     ({"collision_guidance": "on"}, "collision_guidance"),
+    ({"fast_path": "yes"}, "fast_path"),
+    ({"torch_compile": 1}, "torch_compile"),
+    ({"torch_compile": True, "fast_path": False}, "torch_compile.*fast_path"),
 ])
 def test_settings_that_are_not_real_numbers_or_bools_are_refused(kwargs, field):
     with pytest.raises(ValueError, match=field):

@@ -13,8 +13,9 @@ from nuplan_pidimt.postprocess.collision import CollisionGuidance, box_circles, 
 from nuplan_pidimt.postprocess.pipeline import PostProcessing
 from nuplan_pidimt.schema import AgentChannel, StaticChannel
 
+from tests.helpers.ego import EGO_L, EGO_W, OFFSET, lone_ego, put_cone
+
 FEAT = FeatureConfig(future_steps=80, num_neighbors=6, num_predicted_neighbors=2, num_static_objects=2)
-EGO_W, EGO_L, OFFSET = 2.297, 5.176, 1.461  # nuPlan's Pacifica; rear axle -> centre [m]
 T = FEAT.future_steps
 TIMES = torch.arange(0, T + 1, dtype=torch.float32) * FEAT.future_dt_s  # [1 + T] incl. the current frame
 
@@ -182,32 +183,8 @@ def test_solver_data_fn_sees_every_prediction() -> None:
     assert torch.equal(zeroed, torch.zeros_like(x))  # denoise-to-zero returns the (constrained) prediction
 
 
-def lone_ego(batch, speed_mps=None):
-    """A sample_plans test batch with the ego alone (heading +x, nuPlan's Pacifica box; its speed if given)."""
-    batch["agents_past"][:, 0, -1, AgentChannel.COS:AgentChannel.SIN + 1] = torch.tensor([1.0, 0.0])
-    batch["agents_past"][:, 0, -1, AgentChannel.WIDTH] = EGO_W
-    batch["agents_past"][:, 0, -1, AgentChannel.LENGTH] = EGO_L
-    if speed_mps is not None:
-        batch["agents_past"][:, 0, -1, AgentChannel.VX] = speed_mps
-        batch["agents_past"][:, 0, -1, AgentChannel.VY] = 0.0
-    batch["agents_past"][:, 1:] = 0.0
-    batch["agents_past_mask"][:, 1:] = False
-    batch["static_objects_mask"][:] = False
-    return batch
-
-
-def put_cone(batch, x_m: float) -> None:
-    """Static object 0 of every sample: a 0.5 m cone at (x_m, 0)."""
-    batch["static_objects"][:, 0, :] = 0.0
-    batch["static_objects"][:, 0, StaticChannel.X] = x_m
-    batch["static_objects"][:, 0, StaticChannel.COS] = 1.0
-    batch["static_objects"][:, 0, StaticChannel.WIDTH] = 0.5
-    batch["static_objects"][:, 0, StaticChannel.LENGTH] = 0.5
-    batch["static_objects_mask"][:, 0] = True
-
-
 def test_sample_plans_applies_it_in_the_solver_and_after_phnn() -> None:
-    from test_inference_plans import FEAT as TINY, StandIn, make_batch, tiny_cfg
+    from tests.helpers.sampling import FEAT as TINY, StandIn, make_batch, tiny_cfg
 
     from nuplan_pidimt.inference import sample_plans
 

@@ -226,7 +226,7 @@ def test_published_rows_are_the_reference_table() -> None:
     text = table1.format_published(["pidimt_refine"])
     assert "| **Pi-DiMT w/ refine** | 94.08 | 91.46 | 80.19 | 81.69 | 95.83 | 93.13 |" in text
     assert text.splitlines()[0].startswith("| planner (published) | Val14 NR | Val14 R | Test14-hard NR")
-    ref = Path(__file__).resolve().parents[2] / "shared" / "docs" / "REFERENCE.md"
+    ref = Path(__file__).resolve().parents[3] / "shared" / "docs" / "REFERENCE.md"
     if ref.is_file():  # every figure as the reference gives it
         for name, row in table1.PUBLISHED_ROWS.items():
             pairs = " | ".join(f"{row[i]:.2f} / {row[i + 1]:.2f}" for i in (0, 2, 4))

@@ -1,7 +1,7 @@
 """5-leg and offset (staggered) junctions of the town generator (``TownConfig.five_leg_prob`` / ``stagger_prob``,
 the ``junctions`` world family): arms at the drawn angles, split phasing, the offset between the two T-junctions,
 side roads on opposite sides, determinism, and the devkit's map API on such a town. The generic validity checks
-run on the family's towns in ``test_synth_families.py``."""
+run on the family's towns in ``tests/synth/test_families.py``."""
 from __future__ import annotations
 
 import math
@@ -16,7 +16,7 @@ from nuplan_pidimt.synth.maps.build import MAPS_JSON_NAME, write_maps
 from nuplan_pidimt.synth.maps.families import FAMILIES, TRAIN_FAMILIES, TownConfig, build_town, family_town
 from nuplan_pidimt.synth.traffic.world import connector_conflicts
 
-from test_synth_families import tree_digest
+from tests.helpers.synth import tree_digest
 
 BLOCK_M = 170.0
 STRAIGHT = dict(block_m=(BLOCK_M, BLOCK_M), node_jitter_m=0.0, arm_jitter_deg=0.0, merge_split_prob=0.0,

@@ -125,7 +125,7 @@ def test_config_yaml_round_trip(tmp_path):
 def test_default_yaml_is_the_default_config():
     from pathlib import Path
 
-    default = Path(__file__).resolve().parents[1] / "config" / "refine" / "default.yaml"
+    default = Path(__file__).resolve().parents[2] / "config" / "refine" / "default.yaml"
     assert load_refine_config(str(default)) == RefineConfig()
 
 

@@ -8,7 +8,7 @@ from nuplan_pidimt.features.route_frame import RouteFrame
 from nuplan_pidimt.postprocess.carriageway import Bounds, CarriagewayProjection, carriageway_bounds, lane_bounds, \
     project_path
 
-from test_route_frame import lane, straight  # the hand-made roads of the route-frame tests
+from tests.helpers.roads import lane, straight  # the hand-made roads of the route-frame tests
 
 CC = CarriagewayConfig(enabled=True)  # edge margin 0.1 m
 INSET = 2.297 / 2 + 0.1  # half the Pacifica's width + the margin

@@ -1,0 +1,1 @@
+"""Tests of ``nuplan_pidimt.model``."""
