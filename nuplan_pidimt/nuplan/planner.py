@@ -184,18 +184,6 @@ class PiDiMTPlannerConfig:
         """The PDM-style refinement runs (``mode`` model_refine or refine_only)."""
         return self.mode.refines
 
-    def collision_config(self) -> Optional[CollisionGuidanceConfig]:
-        """The validated collision-constraint config, or None when off."""
-        return self.collision_guidance
-
-    def smoothing_config(self) -> Optional[SpeedSmoothingConfig]:
-        """The validated speed-smoothing config, or None when off."""
-        return self.speed_smoothing
-
-    def carriageway_config(self) -> Optional[CarriagewayConfig]:
-        """The validated carriageway-projection config, or None when off."""
-        return self.carriageway
-
 
 def _sampler_option(name: str, value: Any, cls: Type[Any]) -> Any:
     """``cls(**value)`` with ``enabled`` defaulting to True (an instance of ``cls`` is kept); None when the option
@@ -373,9 +361,9 @@ class PiDiMTPlanner(AbstractPlanner):
             from nuplan_pidimt.postprocess.pipeline import PostProcessing
 
             # the plan post-processing, built once: collision constraint, speed smoothing, carriageway projection
-            self._post = PostProcessing.from_configs(self._features_cfg, collision=self._cfg.collision_config(),
-                                                     smoothing=self._cfg.smoothing_config(),
-                                                     carriageway=self._cfg.carriageway_config())
+            self._post = PostProcessing.from_configs(self._features_cfg, collision=self._cfg.collision_guidance,
+                                                     smoothing=self._cfg.speed_smoothing,
+                                                     carriageway=self._cfg.carriageway)
         if self._cfg.refine_enabled:
             from nuplan_pidimt.nuplan import refine_adapter
 

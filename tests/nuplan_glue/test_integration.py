@@ -186,28 +186,28 @@ def test_planner_pidimt_resolves_through_the_plugin():
 
 
 @pytest.mark.parametrize("config_of, overrides, expected", [
-    ("collision_config", [], {"enabled": True, "margin_m": 1.0, "max_accel_mps2": 2.0, "in_solver": True}),
-    ("collision_config", ["planner.pidimt.collision_guidance=null"], None),
-    ("collision_config", ["+planner.pidimt.collision_guidance.in_solver=false"],
+    ("collision_guidance", [], {"enabled": True, "margin_m": 1.0, "max_accel_mps2": 2.0, "in_solver": True}),
+    ("collision_guidance", ["planner.pidimt.collision_guidance=null"], None),
+    ("collision_guidance", ["+planner.pidimt.collision_guidance.in_solver=false"],
      {"in_solver": False, "margin_m": 1.0}),
-    ("collision_config", ["+planner.pidimt.collision_guidance.max_accel_mps2=null",
-                          "+planner.pidimt.collision_guidance.margin_m=0.5"],
+    ("collision_guidance", ["+planner.pidimt.collision_guidance.max_accel_mps2=null",
+                            "+planner.pidimt.collision_guidance.margin_m=0.5"],
      {"max_accel_mps2": None, "margin_m": 0.5}),
-    ("smoothing_config", [], {"enabled": True, "onset_jerk_weight": 30.0, "jerk_weight": 10.0,
-                              "accept_headway_s": 1.0}),
-    ("smoothing_config", ["planner.pidimt.speed_smoothing=null"], None),
-    ("smoothing_config", ["+planner.pidimt.speed_smoothing.accept_headway_s=0"],
+    ("speed_smoothing", [], {"enabled": True, "onset_jerk_weight": 30.0, "jerk_weight": 10.0,
+                             "accept_headway_s": 1.0}),
+    ("speed_smoothing", ["planner.pidimt.speed_smoothing=null"], None),
+    ("speed_smoothing", ["+planner.pidimt.speed_smoothing.accept_headway_s=0"],
      {"accept_headway_s": 0.0, "jerk_weight": 10.0})])
 def test_sampler_options_resolve_from_the_overrides_the_readme_gives(config_of, overrides, expected):
     cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt"] + overrides)
-    got = getattr(instantiate(cfg.planner.pidimt)._cfg, config_of)()
+    got = getattr(instantiate(cfg.planner.pidimt)._cfg, config_of)
     if expected is None:
         assert got is None
     else:
         assert all(getattr(got, k) == v for k, v in expected.items()), got
     refine = instantiate(_compose(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt_refine"])
                          .planner.pidimt_refine)
-    assert getattr(refine._cfg, config_of)() is None  # the refinement was measured without either
+    assert getattr(refine._cfg, config_of) is None  # the refinement was measured without either
 
 
 @pytest.mark.parametrize("mode, planner_name", [

@@ -104,7 +104,7 @@ def test_composed_planner_yaml_builds_the_intended_config(name, tmp_path):
 
     cfg = PiDiMTPlannerConfig(**_kwargs(_compose(name, tmp_path)))
     assert cfg == _expected(name)
-    assert cfg.collision_config() == (PiDiMTPlannerConfig().collision_guidance if name == "pidimt" else
+    assert cfg.collision_guidance == (PiDiMTPlannerConfig().collision_guidance if name == "pidimt" else
                                       cfg.collision_guidance)
 
 
@@ -118,16 +118,16 @@ def test_documented_overrides_compose_and_build(tmp_path):
 
     assert build("pidimt", "planner.pidimt.num_threads=1").num_threads == 1
     off = build("pidimt", "planner.pidimt.collision_guidance=null", "planner.pidimt.speed_smoothing=null")
-    assert off.collision_config() is None and off.smoothing_config() is None
-    assert build("pidimt", "planner.pidimt.carriageway={enabled:true}").carriageway_config().enabled
+    assert off.collision_guidance is None and off.speed_smoothing is None
+    assert build("pidimt", "planner.pidimt.carriageway={enabled:true}").carriageway.enabled
     assert build("pidimt", "planner.pidimt.device=cuda").device == "cuda"
     assert build("pidimt", "planner.pidimt.checkpoint_path=pidimt_small_synth.pt").checkpoint_path == \
         "pidimt_small_synth.pt"
-    assert build("pidimt", "+planner.pidimt.speed_smoothing.accept_headway_s=0").smoothing_config().accept_headway_s \
+    assert build("pidimt", "+planner.pidimt.speed_smoothing.accept_headway_s=0").speed_smoothing.accept_headway_s \
         == 0.0
     cfg = build("pidimt", "+planner.pidimt.collision_guidance.in_solver=false",
                 "+planner.pidimt.collision_guidance.margin_m=0.5")
-    assert not cfg.collision_config().in_solver and cfg.collision_config().margin_m == 0.5
+    assert not cfg.collision_guidance.in_solver and cfg.collision_guidance.margin_m == 0.5
     assert build("pidimt", "+planner.pidimt.debug_record=true").debug_record
     assert build("pidimt", "planner.pidimt.use_phnn=false", "planner.pidimt.temperature=0.5").temperature == 0.5
     assert build("pidimt_refine", "planner.pidimt_refine.num_threads=1").num_threads == 1

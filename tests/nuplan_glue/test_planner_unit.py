@@ -72,17 +72,17 @@ def test_config_is_validated_in_init_and_nothing_is_loaded():
         PiDiMTPlanner(collision_guidance={"margin": 1.0})  # unknown constraint key, named
     with pytest.raises(ValueError, match="margin_m"):
         PiDiMTPlanner(collision_guidance={"margin_m": -1.0})
-    assert PiDiMTPlannerConfig(collision_guidance={"enabled": False}).collision_config() is None
-    assert PiDiMTPlannerConfig(collision_guidance={"margin_m": 1.0}).collision_config().margin_m == 1.0
+    assert PiDiMTPlannerConfig(collision_guidance={"enabled": False}).collision_guidance is None
+    assert PiDiMTPlannerConfig(collision_guidance={"margin_m": 1.0}).collision_guidance.margin_m == 1.0
     with pytest.raises(ValueError, match="speed_smoothing.*onset"):
         PiDiMTPlanner(speed_smoothing={"onset": 1.0})  # unknown smoothing key, named
     with pytest.raises(ValueError, match="speed_smoothing.*jerk_weight"):
         PiDiMTPlanner(speed_smoothing={"jerk_weight": -1.0})
-    assert PiDiMTPlannerConfig(speed_smoothing=None).smoothing_config() is None
-    assert PiDiMTPlannerConfig(speed_smoothing={"enabled": False}).smoothing_config() is None
-    assert PiDiMTPlannerConfig(speed_smoothing={"onset_s": 0.5}).smoothing_config().onset_s == 0.5
-    assert PiDiMTPlannerConfig(carriageway=None).carriageway_config() is None
-    assert PiDiMTPlannerConfig(carriageway={"edge_margin_m": 0.2}).carriageway_config().edge_margin_m == 0.2
+    assert PiDiMTPlannerConfig(speed_smoothing=None).speed_smoothing is None
+    assert PiDiMTPlannerConfig(speed_smoothing={"enabled": False}).speed_smoothing is None
+    assert PiDiMTPlannerConfig(speed_smoothing={"onset_s": 0.5}).speed_smoothing.onset_s == 0.5
+    assert PiDiMTPlannerConfig(carriageway=None).carriageway is None
+    assert PiDiMTPlannerConfig(carriageway={"edge_margin_m": 0.2}).carriageway.edge_margin_m == 0.2
     p = PiDiMTPlanner(checkpoint_path="/does/not/exist.pt")
     assert p._model is None and p.requires_scenario is False
     assert p.observation_type() is DetectionsTracks
@@ -222,7 +222,7 @@ def test_sub_configs_are_typed_at_construction():
     assert default.speed_smoothing == SpeedSmoothingConfig(enabled=True)
     assert default.carriageway is None and default.temperature == DEFAULT_TEMPERATURE == 0.0
     cfg = PiDiMTPlannerConfig(collision_guidance={"margin_m": 0.5}, speed_smoothing={}, carriageway={"enabled": True})
-    assert cfg.collision_guidance == CollisionGuidanceConfig(enabled=True, margin_m=0.5) == cfg.collision_config()
+    assert cfg.collision_guidance == CollisionGuidanceConfig(enabled=True, margin_m=0.5) == cfg.collision_guidance
     assert cfg.speed_smoothing is None and cfg.carriageway == CarriagewayConfig(enabled=True)
     assert PiDiMTPlannerConfig(collision_guidance=CollisionGuidanceConfig(enabled=False)).collision_guidance is None
     moved = dataclasses.replace(cfg, seed=3)  # the typed values go through __post_init__ again unchanged
