@@ -14,12 +14,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Mapping, Tuple
+from typing import Mapping, Optional, Tuple
 
 from nuplan_pidimt.config import SerialisationMixin
 
 REFINE_MODES = ("refine", "refine_only")
 TIE_PREFERENCES = ("learned", "rules")
+AGENT_FORECASTS = ("constant_velocity", "lane_following")
 
 
 def _check(condition: bool, message: str) -> None:
@@ -172,6 +173,11 @@ class ScoringConfig:
     ttc_threshold_s: float = 0.95  # [s] devkit least_min_ttc
     ttc_stopped_speed_mps: float = 5e-3  # [m/s] devkit: TTC undefined for a stopped ego
     ttc_step_stride: int = 1  # check ego projections at every stride-th step of 0.1 s up to ttc_threshold_s
+    # multiplicative: a learned proposal (raw plan or learned path) whose simulated lateral acceleration |v * yaw
+    # rate| exceeds this anywhere in the scored horizon scores 0. The kinematic bicycle has no tyre limit, so a
+    # learned path that hooks back (a U-turn of a few metres at speed) is "tracked" in simulation and can win; no
+    # car corners like that. None = off (PDM-Closed: every proposal is built along the centerline at IDM speeds).
+    learned_max_lat_accel_mps2: Optional[float] = None
     comfort: ComfortConfig = field(default_factory=ComfortConfig)
 
     def __post_init__(self) -> None:
@@ -186,14 +192,19 @@ class ScoringConfig:
             _check(getattr(self, name) > 0, f"ScoringConfig.{name} must be > 0, got {getattr(self, name)}")
         _check(self.ttc_step_stride >= 1, f"ScoringConfig.ttc_step_stride must be >= 1, got {self.ttc_step_stride}")
         _check(self.drivable_area_tolerance_m >= 0, "ScoringConfig.drivable_area_tolerance_m must be >= 0")
+        _check(self.learned_max_lat_accel_mps2 is None or
+               (math.isfinite(self.learned_max_lat_accel_mps2) and self.learned_max_lat_accel_mps2 > 0),
+               f"ScoringConfig.learned_max_lat_accel_mps2 must be None or a finite number > 0, "
+               f"got {self.learned_max_lat_accel_mps2}")
 
 
 @dataclass(frozen=True)
 class RefineConfig(SerialisationMixin):
     """The whole refiner. ``mode='refine'`` uses the learned trajectory; ``'refine_only'`` is PDM-Closed-style.
 
-    Agents are forecast at constant velocity (PDM-Closed). In the planner, ``mode`` follows the planner's mode
-    (``PiDiMTPlannerConfig.mode``: ``model_refine`` -> ``refine``, ``refine_only`` -> ``refine_only``).
+    Agents are forecast at constant velocity (PDM-Closed) unless ``agent_forecast`` says otherwise. In the planner,
+    ``mode`` follows the planner's mode (``PiDiMTPlannerConfig.mode``: ``model_refine`` -> ``refine``,
+    ``refine_only`` -> ``refine_only``).
     """
 
     mode: str = "refine"
@@ -209,6 +220,10 @@ class RefineConfig(SerialisationMixin):
     # proposals within this of the best score count as tied (then tie_preference, then the smallest lateral offset
     # decides): a learned-path offset that buys 0.1 % more progress does not replace the plan it offsets; 0 = exact
     tie_tolerance: float = 0.0
+    # how the other agents move over the horizon: "constant_velocity" (PDM-Closed) or "lane_following" (moving
+    # vehicles and bicycles keep their speed along their lane and the lanes that continue it; see
+    # nuplan_pidimt.refine.observation.forecast)
+    agent_forecast: str = "constant_velocity"
     idm: IDMConfig = field(default_factory=IDMConfig)
     tracker: TrackerConfig = field(default_factory=TrackerConfig)
     motion_model: MotionModelConfig = field(default_factory=MotionModelConfig)
@@ -219,6 +234,8 @@ class RefineConfig(SerialisationMixin):
         _check(self.mode in REFINE_MODES, f"RefineConfig.mode must be one of {REFINE_MODES}, got {self.mode!r}")
         _check(self.tie_preference in TIE_PREFERENCES,
                f"RefineConfig.tie_preference must be one of {TIE_PREFERENCES}, got {self.tie_preference!r}")
+        _check(self.agent_forecast in AGENT_FORECASTS,
+               f"RefineConfig.agent_forecast must be one of {AGENT_FORECASTS}, got {self.agent_forecast!r}")
         _check(0.0 <= self.tie_tolerance < 1.0,
                f"RefineConfig.tie_tolerance must be in [0, 1), got {self.tie_tolerance}")
         _check(self.dt_s > 0, f"RefineConfig.dt_s must be > 0, got {self.dt_s}")

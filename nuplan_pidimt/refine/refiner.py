@@ -109,7 +109,8 @@ def refine(inputs: RefineInputs, cfg: Optional[RefineConfig] = None) -> RefineRe
     lap("centerline")
 
     # 2. forecasts and occupancy over the output horizon
-    forecast = forecast_agents(inputs.agents, cfg.output_steps, cfg.dt_s)
+    lanes = LaneIndex(inputs.lanes)
+    forecast = forecast_agents(inputs.agents, cfg.output_steps, cfg.dt_s, mode=cfg.agent_forecast, lanes=lanes)
     cx, cy = rear_axle_to_center(ego[EgoIndex.X], ego[EgoIndex.Y], ego[EgoIndex.HEADING], dims.rear_axle_to_center_m)
     ego_poly = shapely.polygons(box_corners(cx, cy, ego[EgoIndex.HEADING], dims.length_m, dims.width_m))
     occupancy = Occupancy(forecast, inputs.red_light_polygons, ego_polygon_now=ego_poly)
@@ -125,9 +126,10 @@ def refine(inputs: RefineInputs, cfg: Optional[RefineConfig] = None) -> RefineRe
     lap("simulation")
 
     # 5. scores
-    scorer = ProposalScorer(occupancy, inputs.drivable_area, LaneIndex(inputs.lanes), centerline, dims, cfg.dt_s,
+    scorer = ProposalScorer(occupancy, inputs.drivable_area, lanes, centerline, dims, cfg.dt_s,
                             cfg.scoring, ego_history=inputs.ego_history)
-    result = scorer.score(states)
+    learned = np.isin(proposals.kinds, (ProposalKind.RAW_LEARNED, ProposalKind.LEARNED_PATH))
+    result = scorer.score(states, learned=learned)
     lap("scoring")
 
     # 6. best proposal, emergency brake, output over the full horizon

@@ -206,8 +206,8 @@ def test_tie_tolerance_keeps_the_zero_offset_when_an_offset_gains_little(monkeyp
 
     original = refiner_module.ProposalScorer.score
 
-    def patched(self, states):
-        res = original(self, states)
+    def patched(self, states, learned=None):
+        res = original(self, states, learned=learned)
         res.scores = scores.copy()
         return res
 

@@ -282,3 +282,29 @@ def test_history_comfort_ignores_a_violation_in_the_past_alone():
     whole = comfort_metrics(np.concatenate([hist[None], proposal], axis=1), DT, D, ComfortConfig())
     assert np.abs(whole["lon_jerk"][0, :15]).max() > 4.13  # the past alone does violate the bound
     assert is_comfortable(proposal, DT, D, ComfortConfig(history_s=1.5), history=hist)[0] == 1.0
+
+
+def test_lateral_feasibility_gates_learned_proposals_only():
+    # three copies of a straight drive at 8 m/s with yaw rate 1.0 rad/s at one step: |v * yaw rate| = 8 m/s^2.
+    # With the bound at 7: the learned ones score 0, the rule one is untouched; with the bound at 9 nothing is gated.
+    st = np.repeat(constant_speed(8.0), 3, axis=0)
+    st[:, 20, StateIndex.YAW_RATE] = 1.0
+    learned = np.array([True, False, True])
+    gated = scorer(cfg=ScoringConfig(learned_max_lat_accel_mps2=7.0)).score(st, learned=learned)
+    assert gated.metrics["lateral_feasibility"].tolist() == [0.0, 1.0, 0.0]
+    assert gated.scores[0] == 0.0 and gated.scores[2] == 0.0 and gated.scores[1] == pytest.approx(1.0)
+    loose = scorer(cfg=ScoringConfig(learned_max_lat_accel_mps2=9.0)).score(st, learned=learned)
+    assert loose.metrics["lateral_feasibility"].tolist() == [1.0, 1.0, 1.0]
+    off = scorer().score(st, learned=learned)  # default None: PDM-Closed, no gate
+    assert off.metrics["lateral_feasibility"].tolist() == [1.0, 1.0, 1.0]
+    # the current state (row 0) is not judged: it is where the ego already is
+    st0 = constant_speed(8.0)
+    st0[0, 0, StateIndex.YAW_RATE] = 5.0
+    res = scorer(cfg=ScoringConfig(learned_max_lat_accel_mps2=7.0)).score(st0, learned=np.array([True]))
+    assert res.metrics["lateral_feasibility"][0] == 1.0
+
+
+@pytest.mark.parametrize("bad", [0.0, -1.0, float("nan"), float("inf")])
+def test_lateral_feasibility_bound_must_be_a_positive_number(bad):
+    with pytest.raises(ValueError, match="learned_max_lat_accel_mps2"):
+        ScoringConfig(learned_max_lat_accel_mps2=bad)

@@ -8,3 +8,6 @@ defaults:
 
 pdm_style_refine_only:
   mode: refine_only          # no network: the refinement's rule-based proposals only (RefineConfig defaults)
+  refine:
+    agent_forecast: lane_following  # as planner=pidimt_refine: moving vehicles keep their speed along their lanes
+                             # (refine.agent_forecast=constant_velocity is PDM-Closed's forecast)

@@ -15,7 +15,11 @@ pidimt_refine:
     tie_preference: rules    # equal scores: centerline, then learned path, then the raw plan
     tie_tolerance: 0.02      # scores within 0.02 of the best count as equal (then the smallest lateral offset):
                              # stops +-1 m learned-path offsets from compounding into a drift off the road
+    agent_forecast: lane_following  # moving vehicles keep their speed along their lanes: a constant-velocity
+                             # forecast leaves a curve along the tangent, across the ego's lane
     scoring:
+      learned_max_lat_accel_mps2: 7.0  # [m/s^2] a learned proposal simulated above this |v * yaw rate| scores 0:
+                             # a learned path that hooks back is "tracked" by the kinematic bicycle, not by a car
       comfort:
         history_s: 1.0       # [s] of the driven past in the comfort check: no jerk when switching proposals
     proposals:

@@ -12,6 +12,7 @@ emergency_brake_ttc_s: 2.0    # [s] brake when the best proposal collides (at fa
 emergency_decel_mps2: 4.0     # [m/s^2] deceleration of the emergency brake
 tie_preference: learned       # equal scores: learned (raw plan > learned path > centerline) | rules (the reverse)
 tie_tolerance: 0.0            # scores within this of the best count as equal (then the smallest lateral offset)
+agent_forecast: constant_velocity  # constant_velocity (PDM-Closed) | lane_following (along their lanes)
 idm:
   target_speed_fractions: [0.2, 0.4, 0.6, 0.8, 1.0]  # x lane speed limit
   min_gap_m: 1.0              # [m] s0
@@ -61,6 +62,7 @@ scoring:
   ttc_threshold_s: 0.95                # [s] devkit least_min_ttc
   ttc_stopped_speed_mps: 0.005         # [m/s]
   ttc_step_stride: 1                   # check every stride-th 0.1 s step of the TTC projection
+  learned_max_lat_accel_mps2: null     # [m/s^2] learned proposals simulated above this |v * yaw rate| score 0 (null = off)
   comfort:                             # devkit ego_is_comfortable bounds
     min_lon_accel_mps2: -4.05
     max_lon_accel_mps2: 2.4

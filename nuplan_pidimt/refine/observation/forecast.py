@@ -1,15 +1,34 @@
 """Forecasts of the other agents over the refiner's horizon.
 
-Constant velocity by default (PDM-Closed); optionally the model's own neighbour predictions, continued at
+Constant velocity by default (PDM-Closed); or lane following: a moving vehicle or bicycle inside a lane that points
+its way keeps its speed along that lane's baseline and the lanes that continue it (linked by position: a lane whose
+baseline starts where the last one ends, pointing on); or the model's own neighbour predictions, continued at
 constant velocity beyond their end. Shapes: A agents, T steps after now (T+1 states incl. now).
+
+On a curve a constant-velocity forecast leaves its lane along the tangent: an oncoming car in the next lane is
+forecast straight across the ego's, and every proposal that keeps the lane "collides" with it.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, List, Optional
 
 import numpy as np
 
-from nuplan_pidimt.refine.types import AgentsArray
+from nuplan_pidimt.refine.geometry import Path
+from nuplan_pidimt.refine.types import AgentsArray, AgentType, LaneItem
+
+if TYPE_CHECKING:  # the scorer's lane index (nuplan_pidimt.refine.scoring imports this module's package)
+    from nuplan_pidimt.refine.scoring.lanes import LaneIndex
+
+FORECAST_MODES = ("constant_velocity", "lane_following", "predictions")
+LANE_FOLLOWING_TYPES = (AgentType.VEHICLE, AgentType.BICYCLE)
+LANE_FOLLOWING_MIN_SPEED_MPS = 1.0  # [m/s] slower agents keep their constant-velocity forecast
+LANE_FOLLOWING_MAX_HEADING_ERROR_RAD = np.pi / 6  # agent heading against the lane's travel direction
+LANE_LINK_DISTANCE_M = 1.0  # [m] a lane continues another when its baseline starts this close to the other's end
+LANE_LINK_MAX_ANGLE_RAD = np.pi / 4  # ... and its first segment turns by at most this from the other's last
+LANE_LINK_MAX_LANES = 12  # lanes chained at most per agent
+_JOIN_AHEAD_M = 2.0  # [m] the forecast path joins the baseline this far ahead of the agent's projection
 
 
 @dataclass
@@ -33,12 +52,115 @@ class AgentForecast:
         return np.linalg.norm(self.velocities, axis=-1)
 
 
-def forecast_agents(agents: AgentsArray, steps: int, dt_s: float, mode: str = "constant_velocity") -> AgentForecast:
+def _baseline_path(lane: LaneItem) -> Optional[Path]:
+    """The lane's baseline as a :class:`Path`, cached on the item (None when it has fewer than 2 distinct points)."""
+    if not hasattr(lane, "_forecast_path_cache"):
+        try:
+            path: Optional[Path] = Path(lane.baseline[:, :2])
+        except ValueError:
+            path = None
+        object.__setattr__(lane, "_forecast_path_cache", path)
+    return lane._forecast_path_cache
+
+
+def _successor(lanes: "LaneIndex", starts: np.ndarray, start_dirs: np.ndarray, path: Path) -> int:
+    """Index of the lane that continues ``path`` (its start within LANE_LINK_DISTANCE_M of the end, the straightest
+    within LANE_LINK_MAX_ANGLE_RAD), -1 when none does."""
+    end = path.xy[-1]
+    h = path.heading[-1]
+    near = np.flatnonzero(np.sum((starts - end) ** 2, axis=-1) <= LANE_LINK_DISTANCE_M ** 2)
+    if len(near) == 0:
+        return -1
+    align = start_dirs[near] @ np.array([np.cos(h), np.sin(h)])
+    ok = align >= np.cos(LANE_LINK_MAX_ANGLE_RAD)
+    return int(near[ok][np.argmax(align[ok])]) if ok.any() else -1
+
+
+def _lane_path_ahead(agent_xy: np.ndarray, heading: float, lanes: "LaneIndex", length_m: float) -> Optional[Path]:
+    """The path an agent at ``agent_xy`` heading ``heading`` drives along its lane and the lanes that continue it,
+    at least ``length_m`` long (continued straight past the last lane); None when no lane contains it pointing its
+    way."""
+    pi, li = lanes.containing(agent_xy[:1], agent_xy[1:2])
+    if len(li) == 0:
+        return None
+    dirs = lanes.direction(li, np.full(len(li), agent_xy[0]), np.full(len(li), agent_xy[1]))
+    align = dirs @ np.array([np.cos(heading), np.sin(heading)])
+    best = int(np.argmax(align))
+    if align[best] < np.cos(LANE_FOLLOWING_MAX_HEADING_ERROR_RAD):
+        return None
+    lane = _baseline_path(lanes.lanes[int(li[best])])
+    if lane is None:
+        return None
+    paths: List[Path] = [lane]
+    starts, start_dirs = _lane_starts(lanes)
+    s_join = float(lane.project(agent_xy[None])[0]) + _JOIN_AHEAD_M
+    ahead = lane.length_m - s_join
+    while ahead < length_m and len(paths) < LANE_LINK_MAX_LANES:
+        nxt = _successor(lanes, starts, start_dirs, paths[-1])
+        if nxt < 0 or _baseline_path(lanes.lanes[nxt]) is None:
+            break
+        paths.append(_baseline_path(lanes.lanes[nxt]))
+        ahead += paths[-1].length_m
+    xy = [agent_xy[None]]
+    if s_join < lane.length_m:
+        xy.append(lane.trimmed_from(s_join).xy)
+    xy.extend(p.xy for p in paths[1:])
+    points = np.vstack(xy)
+    if len(points) < 2:  # the agent is at the end of a lane nothing continues
+        return None
+    try:
+        return Path(points).extended(length_m)
+    except ValueError:
+        return None
+
+
+def _lane_starts(lanes: "LaneIndex"):
+    """([L, 2] first baseline point, [L, 2] unit direction of the first segment) of every lane, cached on the
+    index."""
+    cached = getattr(lanes, "_forecast_starts_cache", None)
+    if cached is None:
+        starts = np.full((lanes.num_lanes, 2), np.inf)
+        dirs = np.zeros((lanes.num_lanes, 2))
+        for k, lane in enumerate(lanes.lanes):
+            path = _baseline_path(lane)
+            if path is not None:
+                starts[k] = path.xy[0]
+                dirs[k] = [np.cos(path.heading[0]), np.sin(path.heading[0])]
+        cached = (starts, dirs)
+        lanes._forecast_starts_cache = cached
+    return cached
+
+
+def _follow_lanes(agents: AgentsArray, lanes: "LaneIndex", t: np.ndarray, poses: np.ndarray,
+                  velocities: np.ndarray) -> None:
+    """Overwrite, in place, the forecast of every moving vehicle / bicycle that is in a lane pointing its way with
+    its constant-speed drive along the lanes ahead (see the module docstring)."""
+    speed = np.linalg.norm(agents.states[:, 3:5], axis=-1)
+    follow = np.isin(agents.types, LANE_FOLLOWING_TYPES) & (speed >= LANE_FOLLOWING_MIN_SPEED_MPS)
+    for a in np.flatnonzero(follow):
+        s = speed[a] * t  # [T+1]
+        path = _lane_path_ahead(agents.states[a, :2], float(agents.states[a, 2]), lanes, float(s[-1]) + 1.0)
+        if path is None:
+            continue
+        poses[a] = path.interpolate(s)
+        poses[a, 0] = agents.states[a, :3]
+        h = poses[a, :, 2]
+        velocities[a] = speed[a] * np.stack([np.cos(h), np.sin(h)], axis=-1)
+        velocities[a, 0] = agents.states[a, 3:5]
+
+
+def forecast_agents(agents: AgentsArray, steps: int, dt_s: float, mode: str = "constant_velocity",
+                    lanes: Optional["LaneIndex"] = None) -> AgentForecast:
     """Forecast every agent ``steps`` steps of ``dt_s`` ahead.
 
-    :param mode: ``constant_velocity`` or ``predictions`` (uses ``agents.predictions`` where given; static objects
-        never move in either mode).
+    :param mode: one of :data:`FORECAST_MODES`: ``constant_velocity``; ``lane_following`` (needs ``lanes``; agents
+        it does not apply to keep constant velocity); ``predictions`` (uses ``agents.predictions`` where given).
+        Static objects never move.
     """
+    if mode not in FORECAST_MODES:
+        raise ValueError(f"forecast_agents: unknown mode {mode!r}, expected one of {FORECAST_MODES}")
+    if mode == "lane_following" and lanes is None:
+        raise ValueError("forecast_agents: mode 'lane_following' needs the lanes (a LaneIndex)")
     num = len(agents)
     t = np.arange(steps + 1, dtype=np.float64) * dt_s  # [T+1]
     vel = agents.states[:, 3:5].copy()  # [A, 2]
@@ -48,6 +170,8 @@ def forecast_agents(agents: AgentsArray, steps: int, dt_s: float, mode: str = "c
     poses[:, :, 1] = agents.states[:, None, 1] + vel[:, None, 1] * t
     poses[:, :, 2] = agents.states[:, None, 2]
     velocities = np.repeat(vel[:, None, :], steps + 1, axis=1)
+    if mode == "lane_following" and num > 0 and lanes.num_lanes > 0:
+        _follow_lanes(agents, lanes, t, poses, velocities)
     if mode == "predictions" and agents.predictions is not None and num > 0:
         pred = agents.predictions  # [A, Tp, 3]
         usable = min(pred.shape[1], steps)
@@ -65,7 +189,5 @@ def forecast_agents(agents: AgentsArray, steps: int, dt_s: float, mode: str = "c
             poses[moving, usable + 1:, 1] = last[:, None, 1] + last_v[:, None, 1] * extra
             poses[moving, usable + 1:, 2] = last[:, None, 2]
             velocities[moving, usable + 1:] = last_v[:, None, :]
-    elif mode not in ("constant_velocity", "predictions"):
-        raise ValueError(f"forecast_agents: unknown mode {mode!r}")
     return AgentForecast(poses=poses, velocities=velocities, sizes=agents.sizes.copy(),
                          is_static=agents.is_static.copy())

@@ -1,7 +1,7 @@
 """Scores of simulated proposals: multiplicative gates x weighted metrics (PDM-Closed; State Transformer 2 adds the
 speed-limit gate).
 
-score = no_at_fault_collision * drivable_area * driving_direction * speed_limit
+score = no_at_fault_collision * drivable_area * driving_direction * speed_limit * lateral_feasibility
         * (w_p progress + w_t ttc + w_c comfort) / (w_p + w_t + w_c)
 
 The at-fault rules are the devkit's (``no_ego_at_fault_collisions.py``): a collision is counted once per object at
@@ -27,8 +27,8 @@ from nuplan_pidimt.refine.scoring.comfort import is_comfortable
 from nuplan_pidimt.refine.scoring.lanes import LaneIndex
 from nuplan_pidimt.refine.types import StateIndex, VehicleDims
 
-METRIC_NAMES = ("no_at_fault_collision", "drivable_area", "driving_direction", "speed_limit", "progress", "ttc",
-                "comfort")
+METRIC_NAMES = ("no_at_fault_collision", "drivable_area", "driving_direction", "speed_limit", "lateral_feasibility",
+                "progress", "ttc", "comfort")
 
 
 @dataclass
@@ -88,8 +88,19 @@ class ProposalScorer:
         return ~(counts >= 4).any(axis=1)
 
     # ------------------------------------------------------------------ main
-    def score(self, states: np.ndarray) -> ScoreResult:
-        """Score simulated states [N, T+1, len(StateIndex)] (rear axle)."""
+    def _lateral_feasibility(self, states: np.ndarray, learned: Optional[np.ndarray]) -> np.ndarray:
+        """[N] 0.0 for a learned proposal whose simulated |v * yaw rate| exceeds the bound after now, else 1.0."""
+        bound = self.cfg.learned_max_lat_accel_mps2
+        out = np.ones(states.shape[0])
+        if bound is None or learned is None:
+            return out
+        lat = np.abs(states[:, 1:, StateIndex.VELOCITY] * states[:, 1:, StateIndex.YAW_RATE])  # [N, T]
+        out[np.asarray(learned, dtype=bool) & (lat.max(axis=1, initial=0.0) > bound)] = 0.0
+        return out
+
+    def score(self, states: np.ndarray, learned: Optional[np.ndarray] = None) -> ScoreResult:
+        """Score simulated states [N, T+1, len(StateIndex)] (rear axle); ``learned`` [N] marks the learned
+        proposals (the lateral-feasibility gate, ``ScoringConfig.learned_max_lat_accel_mps2``, applies to them)."""
         cfg, dims, dt = self.cfg, self.dims, self.dt
         n, t1, _ = states.shape
         x, y, h = states[..., StateIndex.X], states[..., StateIndex.Y], states[..., StateIndex.HEADING]
@@ -185,7 +196,8 @@ class ProposalScorer:
         # 7. comfort
         comfort = is_comfortable(states, dt, dims.rear_axle_to_center_m, cfg.comfort, self.ego_history)
 
-        multiplicative = collision * drivable * direction * (speed_limit if cfg.use_speed_limit else 1.0)
+        feasible = self._lateral_feasibility(states, learned)
+        multiplicative = collision * drivable * direction * (speed_limit if cfg.use_speed_limit else 1.0) * feasible
         valid = multiplicative > 0
         best_progress = raw_progress[valid].max() if valid.any() else 0.0
         if best_progress > cfg.progress_distance_threshold_m:
@@ -196,7 +208,8 @@ class ProposalScorer:
         weighted = (cfg.progress_weight * progress + cfg.ttc_weight * ttc + cfg.comfort_weight * comfort) / w
         scores = multiplicative * weighted
         metrics = {"no_at_fault_collision": collision, "drivable_area": drivable, "driving_direction": direction,
-                   "speed_limit": speed_limit, "progress": progress, "ttc": ttc, "comfort": comfort}
+                   "speed_limit": speed_limit, "lateral_feasibility": feasible, "progress": progress, "ttc": ttc,
+                   "comfort": comfort}
         return ScoreResult(scores=scores, metrics=metrics, first_at_fault_s=first_at_fault, progress_m=raw_progress,
                            num_collisions=num_collisions)
 

@@ -1,0 +1,90 @@
+"""Agent forecasts: constant velocity and lane following, on hand-made lanes with hand-computed answers."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+
+from nuplan_pidimt.refine.observation.forecast import forecast_agents
+from nuplan_pidimt.refine.scoring.lanes import LaneIndex
+from nuplan_pidimt.refine.types import AgentsArray, AgentType, LaneItem
+
+DT = 0.1
+RADIUS_M = 50.0
+
+
+def arc_lane(theta0: float, theta1: float, lane_id: str, radius_m: float = RADIUS_M) -> LaneItem:
+    """A counter-clockwise arc lane of the given radius around the origin, 3.5 m wide."""
+    theta = np.linspace(theta0, theta1, 200)
+    baseline = radius_m * np.stack([np.cos(theta), np.sin(theta)], axis=-1)
+    polygon = shapely.LineString(baseline).buffer(1.75, cap_style="flat")
+    return LaneItem(polygon, baseline, 15.0, lane_id)
+
+
+def agent_on_arc(theta: float, speed_mps: float, kind: AgentType = AgentType.VEHICLE, reverse: bool = False):
+    """An agent on the arc at angle ``theta``, heading along it (counter-clockwise; clockwise when ``reverse``)."""
+    x, y = RADIUS_M * np.cos(theta), RADIUS_M * np.sin(theta)
+    h = theta + (-np.pi / 2 if reverse else np.pi / 2)
+    return AgentsArray(np.array([[x, y, h, speed_mps * np.cos(h), speed_mps * np.sin(h)]]), np.array([[4.8, 2.0]]),
+                       np.array([kind]))
+
+
+def radius_at(forecast, step: int) -> float:
+    return float(np.hypot(*forecast.poses[0, step, :2]))
+
+
+def test_constant_velocity_leaves_a_curved_lane_along_the_tangent():
+    # 10 m/s for 3 s from the arc: sqrt(50^2 + 30^2) = 58.31 m from the centre
+    f = forecast_agents(agent_on_arc(0.0, 10.0), 30, DT)
+    assert radius_at(f, 30) == pytest.approx(np.hypot(RADIUS_M, 30.0), abs=1e-9)
+
+
+def test_lane_following_stays_on_the_arc_at_the_agents_speed():
+    lanes = LaneIndex([arc_lane(-0.2, 1.5, "arc")])
+    f = forecast_agents(agent_on_arc(0.0, 10.0), 30, DT, mode="lane_following", lanes=lanes)
+    # on the circle (the 2 m join chord and the 200-point polyline sag: centimetres), 30 m along it at 3 s
+    for step in (10, 20, 30):
+        assert radius_at(f, step) == pytest.approx(RADIUS_M, abs=0.05)
+    angle = np.arctan2(f.poses[0, 30, 1], f.poses[0, 30, 0])
+    assert angle * RADIUS_M == pytest.approx(30.0, abs=0.1)
+    # heading along the arc, speed kept, row 0 untouched
+    assert f.poses[0, 30, 2] == pytest.approx(angle + np.pi / 2, abs=0.02)
+    assert np.allclose(f.speeds[0], 10.0)
+    assert np.allclose(f.poses[0, 0], agent_on_arc(0.0, 10.0).states[0, :3])
+
+
+def test_lane_following_continues_into_the_lane_that_starts_where_its_lane_ends():
+    # the agent's lane ends after 0.3 rad (15 m); the next one continues the arc; a third starts there too but turns
+    # away at 90 degrees and is not taken
+    first, second = arc_lane(-0.2, 0.3, "first"), arc_lane(0.3, 1.5, "second")
+    end = first.baseline[-1]
+    side = LaneItem(shapely.LineString([end, end + [50.0, 0.0]]).buffer(1.75, cap_style="flat"),
+                    np.array([end, end + [50.0, 0.0]]), 15.0, "side")
+    f = forecast_agents(agent_on_arc(0.0, 10.0), 40, DT, mode="lane_following",
+                        lanes=LaneIndex([first, side, second]))
+    assert radius_at(f, 40) == pytest.approx(RADIUS_M, abs=0.05)  # 40 m along: 25 m into the second lane
+
+
+def test_lane_following_continues_straight_past_the_last_lane():
+    lane = arc_lane(-0.2, 0.3, "short")  # 15 m ahead of the agent, then nothing
+    f = forecast_agents(agent_on_arc(0.0, 10.0), 30, DT, mode="lane_following", lanes=LaneIndex([lane]))
+    end, h = lane.baseline[-1], 0.3 + np.pi / 2
+    expected = end + (30.0 - RADIUS_M * 0.3) * np.array([np.cos(h), np.sin(h)])
+    assert np.allclose(f.poses[0, 30, :2], expected, atol=0.1)
+
+
+@pytest.mark.parametrize("agents", [agent_on_arc(0.0, 10.0, reverse=True),  # against the lane
+                                    agent_on_arc(0.0, 10.0, kind=AgentType.PEDESTRIAN),
+                                    agent_on_arc(0.0, 0.5)])  # below the minimum speed
+def test_lane_following_leaves_other_agents_at_constant_velocity(agents):
+    lanes = LaneIndex([arc_lane(-0.2, 1.5, "arc")])
+    follow = forecast_agents(agents, 30, DT, mode="lane_following", lanes=lanes)
+    constant = forecast_agents(agents, 30, DT)
+    assert np.array_equal(follow.poses, constant.poses) and np.array_equal(follow.velocities, constant.velocities)
+
+
+def test_lane_following_without_lanes_is_refused_and_unknown_modes_named():
+    with pytest.raises(ValueError, match="needs the lanes"):
+        forecast_agents(agent_on_arc(0.0, 10.0), 10, DT, mode="lane_following")
+    with pytest.raises(ValueError, match="unknown mode 'curvy'"):
+        forecast_agents(agent_on_arc(0.0, 10.0), 10, DT, mode="curvy")
