@@ -89,12 +89,15 @@ def _expected(name: str) -> Any:
         return PiDiMTPlannerConfig()
     if name == "pidimt_refine":
         refine = RefineConfig(mode="refine", tie_preference="rules", tie_tolerance=0.02,
-                              scoring=ScoringConfig(comfort=ComfortConfig(history_s=1.0)),
+                              agent_forecast="lane_following",
+                              scoring=ScoringConfig(learned_max_lat_accel_mps2=7.0,
+                                                    comfort=ComfortConfig(history_s=1.0)),
                               proposals=ProposalConfig(centerline_lateral_offsets_m=(-1.0, 0.0, 1.0)))
         return PiDiMTPlannerConfig(checkpoint_path="pidimt_small_synth_stage2.pt", temperature=0.5,
                                    mode=PlannerMode.MODEL_REFINE, refine=refine, collision_guidance=None,
                                    speed_smoothing=None)
-    return PiDiMTPlannerConfig(mode=PlannerMode.REFINE_ONLY, refine=RefineConfig(mode="refine_only"))
+    return PiDiMTPlannerConfig(mode=PlannerMode.REFINE_ONLY,
+                               refine=RefineConfig(mode="refine_only", agent_forecast="lane_following"))
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -134,13 +137,18 @@ def test_documented_overrides_compose_and_build(tmp_path):
     published = build("pidimt_refine", "planner.pidimt_refine.refine.proposals.centerline_lateral_offsets_m=[0.0]",
                       "planner.pidimt_refine.refine.tie_preference=learned",
                       "planner.pidimt_refine.refine.scoring.comfort.history_s=0.0",
-                      "planner.pidimt_refine.refine.tie_tolerance=0.0")
+                      "planner.pidimt_refine.refine.tie_tolerance=0.0",
+                      "planner.pidimt_refine.refine.agent_forecast=constant_velocity",
+                      "planner.pidimt_refine.refine.scoring.learned_max_lat_accel_mps2=null")
     from nuplan_pidimt.refine.config import RefineConfig
 
     assert published.refine == RefineConfig()  # the published rules: RefineConfig's defaults
     assert build("pidimt_refine", "+planner.pidimt_refine.debug_record=true").debug_record
     assert build("pdm_style_refine_only", "planner.pdm_style_refine_only.checkpoint_path=x.pt",
-                 "planner.pdm_style_refine_only.solver_steps=2").refine == RefineConfig(mode="refine_only")
+                 "planner.pdm_style_refine_only.solver_steps=2").refine == RefineConfig(
+        mode="refine_only", agent_forecast="lane_following")
+    pdm_closed = build("pdm_style_refine_only", "planner.pdm_style_refine_only.refine.agent_forecast=constant_velocity")
+    assert pdm_closed.refine == RefineConfig(mode="refine_only")  # PDM-Closed's constant-velocity forecast
 
 
 def test_devkit_simulation_config_builds_the_same_planners(tmp_path):

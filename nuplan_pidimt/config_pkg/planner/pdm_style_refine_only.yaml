@@ -7,7 +7,8 @@ defaults:
   - _self_
 
 pdm_style_refine_only:
-  mode: refine_only          # no network: the refinement's rule-based proposals only (RefineConfig defaults)
+  mode: refine_only          # no network: the refinement's rule-based proposals only (RefineConfig defaults but
+                             # the forecast below)
   refine:
     agent_forecast: lane_following  # as planner=pidimt_refine: moving vehicles keep their speed along their lanes
                              # (refine.agent_forecast=constant_velocity is PDM-Closed's forecast)
