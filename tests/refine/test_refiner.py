@@ -217,3 +217,45 @@ def test_tie_tolerance_keeps_the_zero_offset_when_an_offset_gains_little(monkeyp
     assert refine(inputs, RefineConfig(tie_tolerance=0.0005)).best_index == plus
     with pytest.raises(ValueError, match="tie_tolerance"):
         RefineConfig(tie_tolerance=-0.1)
+
+
+def _curve_scene(oncoming_angle_rad: float) -> RefineInputs:
+    """A two-way left-hand bend around the origin: the ego lane (radius 63.5 m, counter-clockwise, the outer lane)
+    and the oncoming lane (radius 60 m, clockwise); the ego at angle 0 at 10 m/s, an oncoming car at 10 m/s on its
+    lane at ``oncoming_angle_rad``."""
+    import shapely
+
+    from nuplan_pidimt.refine.types import LaneItem
+
+    r_ego, r_onc = 63.5, 60.0
+    theta = np.linspace(-0.5, 2.0, 400)
+    ego_line = r_ego * np.stack([np.cos(theta), np.sin(theta)], axis=-1)
+    onc_line = (r_onc * np.stack([np.cos(theta), np.sin(theta)], axis=-1))[::-1]
+    lanes = [LaneItem(shapely.LineString(ego_line).buffer(1.75, cap_style="flat"), ego_line, 15.0, "ego"),
+             LaneItem(shapely.LineString(onc_line).buffer(1.75, cap_style="flat"), onc_line, 15.0, "oncoming")]
+    drivable = shapely.LineString((r_ego + r_onc) / 2 * np.stack([np.cos(theta), np.sin(theta)], axis=-1)).buffer(
+        4.0, cap_style="flat")
+    keep = theta >= 0.0
+    centerline = np.concatenate([ego_line[keep], (theta[keep] + np.pi / 2)[:, None]], axis=1)
+    ego = np.array([r_ego, 0.0, np.pi / 2, 10.0, 0.0, 0.0, 0.0, np.arctan(VehicleDims().wheel_base_m / r_ego),
+                    10.0 / r_ego])
+    a = oncoming_angle_rad
+    h = a - np.pi / 2  # clockwise
+    agents = AgentsArray(np.array([[r_onc * np.cos(a), r_onc * np.sin(a), h, 10.0 * np.cos(h), 10.0 * np.sin(h)]]),
+                         np.array([[4.8, 2.0]]), np.array([AgentType.VEHICLE]))
+    return RefineInputs(ego_state=ego, centerline=centerline, agents=agents, drivable_area=drivable,
+                        centerline_speed_limits_mps=np.full(len(centerline), 15.0), lanes=lanes)
+
+
+def test_lane_following_forecast_removes_the_phantom_collision_of_an_oncoming_car_on_a_bend():
+    # the oncoming car on the inner lane, at 10 m/s along its tangent, reaches the ego's outer lane after
+    # sqrt(63.5^2 - 60^2) = 20.8 m (2.1 s), at angle 0.65 - atan(20.8 / 60) = 0.32 rad, where the ego at 10 m/s is
+    # after 0.32 * 63.5 / 10 = 2.0 s: with a constant-velocity forecast every proposal that keeps the lane meets it
+    # and the refiner brakes; forecast along its lane it stays on its own and nothing collides
+    inputs = _curve_scene(0.65)
+    cv = refine(inputs, RefineConfig(mode="refine_only"))
+    assert np.all(cv.metrics["no_at_fault_collision"][cv.proposal_kinds == ProposalKind.CENTERLINE] < 1.0)
+    assert cv.emergency_brake
+    lf = refine(inputs, RefineConfig(mode="refine_only", agent_forecast="lane_following"))
+    assert np.all(lf.metrics["no_at_fault_collision"] == 1.0)
+    assert not lf.emergency_brake and lf.scores.max() > 0.9
