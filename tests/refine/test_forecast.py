@@ -21,11 +21,14 @@ def arc_lane(theta0: float, theta1: float, lane_id: str, radius_m: float = RADIU
     return LaneItem(polygon, baseline, 15.0, lane_id)
 
 
-def agent_on_arc(theta: float, speed_mps: float, kind: AgentType = AgentType.VEHICLE, reverse: bool = False):
-    """An agent on the arc at angle ``theta``, heading along it (counter-clockwise; clockwise when ``reverse``)."""
+def agent_on_arc(theta: float, speed_mps: float, kind: AgentType = AgentType.VEHICLE, reverse: bool = False,
+                 backing: bool = False):
+    """An agent on the arc at angle ``theta``, heading along it (counter-clockwise; clockwise when ``reverse``);
+    ``backing``: it moves against its heading."""
     x, y = RADIUS_M * np.cos(theta), RADIUS_M * np.sin(theta)
     h = theta + (-np.pi / 2 if reverse else np.pi / 2)
-    return AgentsArray(np.array([[x, y, h, speed_mps * np.cos(h), speed_mps * np.sin(h)]]), np.array([[4.8, 2.0]]),
+    v = -speed_mps if backing else speed_mps
+    return AgentsArray(np.array([[x, y, h, v * np.cos(h), v * np.sin(h)]]), np.array([[4.8, 2.0]]),
                        np.array([kind]))
 
 
@@ -74,6 +77,7 @@ def test_lane_following_continues_straight_past_the_last_lane():
 
 
 @pytest.mark.parametrize("agents", [agent_on_arc(0.0, 10.0, reverse=True),  # against the lane
+                                    agent_on_arc(0.0, 3.0, backing=True),  # facing along it, moving back
                                     agent_on_arc(0.0, 10.0, kind=AgentType.PEDESTRIAN),
                                     agent_on_arc(0.0, 0.5)])  # below the minimum speed
 def test_lane_following_leaves_other_agents_at_constant_velocity(agents):

@@ -77,10 +77,10 @@ def _successor(lanes: "LaneIndex", starts: np.ndarray, start_dirs: np.ndarray, p
 
 
 def _lane_path_ahead(agent_xy: np.ndarray, heading: float, lanes: "LaneIndex", length_m: float) -> Optional[Path]:
-    """The path an agent at ``agent_xy`` heading ``heading`` drives along its lane and the lanes that continue it,
-    at least ``length_m`` long (continued straight past the last lane); None when no lane contains it pointing its
-    way."""
-    pi, li = lanes.containing(agent_xy[:1], agent_xy[1:2])
+    """The path an agent at ``agent_xy`` moving in direction ``heading`` drives along its lane and the lanes that
+    continue it, at least ``length_m`` long (continued straight past the last lane); None when no lane contains it
+    pointing its way."""
+    _, li = lanes.containing(agent_xy[:1], agent_xy[1:2])
     if len(li) == 0:
         return None
     dirs = lanes.direction(li, np.full(len(li), agent_xy[0]), np.full(len(li), agent_xy[1]))
@@ -133,13 +133,15 @@ def _lane_starts(lanes: "LaneIndex"):
 
 def _follow_lanes(agents: AgentsArray, lanes: "LaneIndex", t: np.ndarray, poses: np.ndarray,
                   velocities: np.ndarray) -> None:
-    """Overwrite, in place, the forecast of every moving vehicle / bicycle that is in a lane pointing its way with
-    its constant-speed drive along the lanes ahead (see the module docstring)."""
+    """Overwrite, in place, the forecast of every moving vehicle / bicycle that is in a lane pointing the way it
+    moves (its velocity's direction: a car backing out of a bay is not sent forward) with its constant-speed drive
+    along the lanes ahead (see the module docstring)."""
     speed = np.linalg.norm(agents.states[:, 3:5], axis=-1)
+    motion = np.arctan2(agents.states[:, 4], agents.states[:, 3])
     follow = np.isin(agents.types, LANE_FOLLOWING_TYPES) & (speed >= LANE_FOLLOWING_MIN_SPEED_MPS)
     for a in np.flatnonzero(follow):
         s = speed[a] * t  # [T+1]
-        path = _lane_path_ahead(agents.states[a, :2], float(agents.states[a, 2]), lanes, float(s[-1]) + 1.0)
+        path = _lane_path_ahead(agents.states[a, :2], float(motion[a]), lanes, float(s[-1]) + 1.0)
         if path is None:
             continue
         poses[a] = path.interpolate(s)
