@@ -16,7 +16,7 @@ from typing import TYPE_CHECKING, List, Optional
 import numpy as np
 
 from nuplan_pidimt.refine.geometry import Path
-from nuplan_pidimt.refine.types import AgentsArray, AgentType, LaneItem
+from nuplan_pidimt.refine.types import AgentsArray, AgentType
 
 if TYPE_CHECKING:  # the scorer's lane index (nuplan_pidimt.refine.scoring imports this module's package)
     from nuplan_pidimt.refine.scoring.lanes import LaneIndex
@@ -52,18 +52,7 @@ class AgentForecast:
         return np.linalg.norm(self.velocities, axis=-1)
 
 
-def _baseline_path(lane: LaneItem) -> Optional[Path]:
-    """The lane's baseline as a :class:`Path`, cached on the item (None when it has fewer than 2 distinct points)."""
-    if not hasattr(lane, "_forecast_path_cache"):
-        try:
-            path: Optional[Path] = Path(lane.baseline[:, :2])
-        except ValueError:
-            path = None
-        object.__setattr__(lane, "_forecast_path_cache", path)
-    return lane._forecast_path_cache
-
-
-def _successor(lanes: "LaneIndex", starts: np.ndarray, start_dirs: np.ndarray, path: Path) -> int:
+def _successor(starts: np.ndarray, start_dirs: np.ndarray, path: Path) -> int:
     """Index of the lane that continues ``path`` (its start within LANE_LINK_DISTANCE_M of the end, the straightest
     within LANE_LINK_MAX_ANGLE_RAD), -1 when none does."""
     end = path.xy[-1]
@@ -76,30 +65,21 @@ def _successor(lanes: "LaneIndex", starts: np.ndarray, start_dirs: np.ndarray, p
     return int(near[ok][np.argmax(align[ok])]) if ok.any() else -1
 
 
-def _lane_path_ahead(agent_xy: np.ndarray, heading: float, lanes: "LaneIndex", length_m: float) -> Optional[Path]:
-    """The path an agent at ``agent_xy`` moving in direction ``heading`` drives along its lane and the lanes that
-    continue it, at least ``length_m`` long (continued straight past the last lane); None when no lane contains it
-    pointing its way."""
-    _, li = lanes.containing(agent_xy[:1], agent_xy[1:2])
-    if len(li) == 0:
-        return None
-    dirs = lanes.direction(li, np.full(len(li), agent_xy[0]), np.full(len(li), agent_xy[1]))
-    align = dirs @ np.array([np.cos(heading), np.sin(heading)])
-    best = int(np.argmax(align))
-    if align[best] < np.cos(LANE_FOLLOWING_MAX_HEADING_ERROR_RAD):
-        return None
-    lane = _baseline_path(lanes.lanes[int(li[best])])
+def _lane_path_ahead(agent_xy: np.ndarray, lane_idx: int, lanes: "LaneIndex", length_m: float) -> Optional[Path]:
+    """The path an agent at ``agent_xy`` in lane ``lane_idx`` drives along it and the lanes that continue it, at
+    least ``length_m`` long (continued straight past the last lane); None when the lane has no baseline path."""
+    lane = lanes.baseline_path(lane_idx)
     if lane is None:
         return None
     paths: List[Path] = [lane]
-    starts, start_dirs = _lane_starts(lanes)
+    starts, start_dirs = lanes.baseline_starts()
     s_join = float(lane.project(agent_xy[None])[0]) + _JOIN_AHEAD_M
     ahead = lane.length_m - s_join
     while ahead < length_m and len(paths) < LANE_LINK_MAX_LANES:
-        nxt = _successor(lanes, starts, start_dirs, paths[-1])
-        if nxt < 0 or _baseline_path(lanes.lanes[nxt]) is None:
+        nxt = _successor(starts, start_dirs, paths[-1])
+        if nxt < 0 or lanes.baseline_path(nxt) is None:
             break
-        paths.append(_baseline_path(lanes.lanes[nxt]))
+        paths.append(lanes.baseline_path(nxt))
         ahead += paths[-1].length_m
     xy = [agent_xy[None]]
     if s_join < lane.length_m:
@@ -114,21 +94,21 @@ def _lane_path_ahead(agent_xy: np.ndarray, heading: float, lanes: "LaneIndex", l
         return None
 
 
-def _lane_starts(lanes: "LaneIndex"):
-    """([L, 2] first baseline point, [L, 2] unit direction of the first segment) of every lane, cached on the
-    index."""
-    cached = getattr(lanes, "_forecast_starts_cache", None)
-    if cached is None:
-        starts = np.full((lanes.num_lanes, 2), np.inf)
-        dirs = np.zeros((lanes.num_lanes, 2))
-        for k, lane in enumerate(lanes.lanes):
-            path = _baseline_path(lane)
-            if path is not None:
-                starts[k] = path.xy[0]
-                dirs[k] = [np.cos(path.heading[0]), np.sin(path.heading[0])]
-        cached = (starts, dirs)
-        lanes._forecast_starts_cache = cached
-    return cached
+def _lanes_of(xy: np.ndarray, motion: np.ndarray, lanes: "LaneIndex") -> np.ndarray:
+    """[A] index of the lane each of [A, 2] points lies in whose travel direction is closest to its ``motion``
+    heading [A] and within LANE_FOLLOWING_MAX_HEADING_ERROR_RAD; -1 where none is. One lane query for all."""
+    out = np.full(len(xy), -1)
+    pi, li = lanes.containing(xy[:, 0], xy[:, 1])
+    if len(li) == 0:
+        return out
+    dirs = lanes.direction(li, xy[pi, 0], xy[pi, 1])
+    align = dirs[:, 0] * np.cos(motion[pi]) + dirs[:, 1] * np.sin(motion[pi])
+    for a in np.unique(pi):
+        sel = np.flatnonzero(pi == a)  # the lane tree's order, as a single-point query returns it
+        best = sel[int(np.argmax(align[sel]))]
+        if align[best] >= np.cos(LANE_FOLLOWING_MAX_HEADING_ERROR_RAD):
+            out[a] = li[best]
+    return out
 
 
 def _follow_lanes(agents: AgentsArray, lanes: "LaneIndex", t: np.ndarray, poses: np.ndarray,
@@ -138,10 +118,13 @@ def _follow_lanes(agents: AgentsArray, lanes: "LaneIndex", t: np.ndarray, poses:
     along the lanes ahead (see the module docstring)."""
     speed = np.linalg.norm(agents.states[:, 3:5], axis=-1)
     motion = np.arctan2(agents.states[:, 4], agents.states[:, 3])
-    follow = np.isin(agents.types, LANE_FOLLOWING_TYPES) & (speed >= LANE_FOLLOWING_MIN_SPEED_MPS)
-    for a in np.flatnonzero(follow):
+    follow = np.flatnonzero(np.isin(agents.types, LANE_FOLLOWING_TYPES) & (speed >= LANE_FOLLOWING_MIN_SPEED_MPS))
+    lane_of = _lanes_of(agents.states[follow, :2], motion[follow], lanes)
+    for a, lane_idx in zip(follow, lane_of):
+        if lane_idx < 0:
+            continue
         s = speed[a] * t  # [T+1]
-        path = _lane_path_ahead(agents.states[a, :2], float(motion[a]), lanes, float(s[-1]) + 1.0)
+        path = _lane_path_ahead(agents.states[a, :2], int(lane_idx), lanes, float(s[-1]) + 1.0)
         if path is None:
             continue
         poses[a] = path.interpolate(s)

@@ -1,11 +1,12 @@
 """Lane lookup for the scorer: which lanes contain a point, their travel direction there and speed limit."""
 from __future__ import annotations
 
-from typing import List, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 import shapely
 
+from nuplan_pidimt.refine.geometry import Path
 from nuplan_pidimt.refine.types import LaneItem
 
 _SIMPLIFY_TOLERANCE_M = 0.02  # [m] baseline simplification for direction look-ups
@@ -59,3 +60,29 @@ class LaneIndex:
             v = vec[np.argmin(d2, axis=1)]
             out[sel] = v / np.sqrt(np.sum(v ** 2, axis=-1, keepdims=True))
         return out
+
+    def baseline_path(self, lane_idx: int) -> Optional[Path]:
+        """Lane ``lane_idx``'s baseline as a :class:`Path`, cached on the item (lanes are static and the adapter
+        reuses its items across steps); None when it has fewer than 2 distinct points."""
+        lane = self.lanes[lane_idx]
+        if not hasattr(lane, "_path_cache"):
+            try:
+                path: Optional[Path] = Path(lane.baseline[:, :2])
+            except ValueError:
+                path = None
+            object.__setattr__(lane, "_path_cache", path)
+        return lane._path_cache
+
+    def baseline_starts(self) -> Tuple[np.ndarray, np.ndarray]:
+        """([L, 2] first baseline point, [L, 2] unit direction of the first segment) of every lane (inf / 0 for a
+        lane without a baseline path), computed once per index."""
+        if getattr(self, "_starts", None) is None:
+            starts = np.full((self.num_lanes, 2), np.inf)
+            dirs = np.zeros((self.num_lanes, 2))
+            for k in range(self.num_lanes):
+                path = self.baseline_path(k)
+                if path is not None:
+                    starts[k] = path.xy[0]
+                    dirs[k] = [np.cos(path.heading[0]), np.sin(path.heading[0])]
+            self._starts = (starts, dirs)
+        return self._starts
