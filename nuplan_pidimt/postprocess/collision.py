@@ -97,7 +97,9 @@ def path_bounds(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_
     ``prune`` (default) only the (time, pose, obstacle) triples that a conservative box-level test cannot rule
     out are paired circle by circle (:func:`_blocking_triples`; a few per cent of them in a crowd), with the
     same arithmetic on the same values: the same bounds as ``prune=False``, which pairs them all (and which
-    ``prune`` also does below :data:`_PRUNE_MIN_PAIRS` circle pairs, where fewer operations cost less).
+    ``prune`` also does below :data:`_PRUNE_MIN_PAIRS` circle pairs, where fewer operations cost less). The ego
+    circles of a pose lie on its heading axis and share one lateral offset from an obstacle circle
+    (:func:`_ego_axis`, :func:`_allowed_arc`), so the work is per obstacle circle, not per circle pair.
 
     :param ego_c: [B, F, Ce, 2] ego circle centres of the path frames. :param ego_r: [B] ego circle radius.
     :param ego_h: [B, F, 2] unit ego heading. :param arc_s: [B, F] arc length of the path frames [m].
@@ -115,22 +117,50 @@ def path_bounds(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_
         frames = torch.arange(1, k + 1, device=obs_c.device)
         own = allowed[:, torch.arange(k, device=obs_c.device), frames]  # [B, K, J]: obstacle at k vs frame k
         return bound, (own < arc_s[:, 1:k + 1, None]).any(dim=1)
-    # by components (no [..., 2] temporaries): [B, K, F, Ce, J, Co] ego circle - obstacle circle
-    dx = ego_c[:, None, :, :, None, None, 0] - obs_c[:, :, None, None, :, :, 0]
-    dy = ego_c[:, None, :, :, None, None, 1] - obs_c[:, :, None, None, :, :, 1]
-    a = dx * ego_h[:, None, :, None, None, None, 0] + dy * ego_h[:, None, :, None, None, None, 1]  # along heading
-    b2 = (dx * dx + dy * dy) - a * a  # lateral offset squared
-    touch = ego_r[:, None, None, None, None, None] + obs_r[:, None, None, None, :, None]  # radii sum
-    reach = touch + margin_m[:, None, None, None, None, None]
-    blocked = (a < 0) & (b2 < touch * touch) & obs_valid[:, :, None, None, :, None]  # overlap laterally
-    allowed = arc_s[:, None, :, None, None, None] - (a + torch.sqrt((reach * reach - b2).clamp_min(0.0)))
-    allowed = torch.where(blocked, allowed, torch.full_like(allowed, float("inf")))
-    allowed = allowed.amin(dim=(3, 5))  # [B, K, F, J] over circle pairs
+    mid, offs = _ego_axis(ego_c, ego_h)  # [B, F, 2], [B, F, Ce]
+    touch = ego_r[:, None, None, None, None] + obs_r[:, None, None, :, None]  # [B, 1, 1, J, 1] radii sum
+    allowed = _allowed_arc(  # [B, K, F, J, Co] -> [B, K, F, J] over circle pairs
+        mid[:, None, :, None, None, 0], mid[:, None, :, None, None, 1], ego_h[:, None, :, None, None, 0],
+        ego_h[:, None, :, None, None, 1], offs[:, None, :, None, None, :], arc_s[:, None, :, None, None],
+        obs_c[:, :, None, :, :, 0], obs_c[:, :, None, :, :, 1], touch, touch + margin_m[:, None, None, None, None],
+        obs_valid[:, :, None, :, None]).amin(dim=-1)
     bound = allowed.amin(dim=2)  # [B, K, J] over path poses
     frames = torch.arange(1, k + 1, device=obs_c.device)
     own = allowed[:, torch.arange(k, device=obs_c.device), frames]  # [B, K, J]: obstacle at k vs frame k
     conflict = (own < arc_s[:, 1:k + 1, None]).any(dim=1)  # [B, J]
     return bound, conflict
+
+
+def _ego_axis(ego_c: Tensor, ego_h: Tensor) -> Tuple[Tensor, Tensor]:
+    """The ego circles of each pose as a midpoint and offsets along the heading: (mid [B, F, 2], offsets
+    [B, F, Ce], ascending). :func:`box_circles` puts them on the box's long axis, so circle ``i`` is
+    ``mid + o_i h`` and its lateral offset from any point equals the midpoint's."""
+    mid = 0.5 * (ego_c[..., 0, :] + ego_c[..., -1, :])  # [B, F, 2]
+    rel = ego_c - mid.unsqueeze(-2)  # [B, F, Ce, 2]
+    return mid, rel[..., 0] * ego_h[..., None, 0] + rel[..., 1] * ego_h[..., None, 1]
+
+
+def _allowed_arc(mx: Tensor, my: Tensor, hx: Tensor, hy: Tensor, offs: Tensor, arc_s: Tensor, nx: Tensor,
+                 ny: Tensor, touch: Tensor, reach: Tensor, valid: Tensor) -> Tensor:
+    """Step 2 for pose-obstacle circle pairs, elementwise (all arguments broadcast; ``offs`` has a last axis Ce).
+
+    With ``d = mid - n``, ``a0 = d . h`` and the lateral offset ``l = d x h`` (the same for every ego circle on
+    the axis), ego circle ``i`` is blocked when ``a0 + o_i < 0`` and ``l^2 < touch^2``; it allows the arc length
+    ``s - (a0 + o_i + sqrt(reach^2 - l^2))``, smallest for the largest blocked ``o_i``. :returns: the allowed
+    arc length over the ego circles, +inf where none is blocked.
+    """
+    dx, dy = mx - nx, my - ny
+    a0 = dx * hx + dy * hy  # along the heading, from the obstacle circle to the ego axis midpoint
+    lat = dx * hy - dy * hx
+    lat2 = lat * lat
+    behind = -a0  # ego circle i blocked when o_i < -a0
+    off = offs[..., 0]
+    blocked = (off < behind) & (lat2 < touch * touch) & valid
+    for i in range(1, offs.shape[-1]):  # ascending: the largest blocked offset wins
+        o_i = offs[..., i]
+        off = torch.where(o_i < behind, o_i, off)
+    val = arc_s - (a0 + off + torch.sqrt((reach * reach - lat2).clamp_min(0.0)))
+    return torch.where(blocked, val, torch.full_like(val, float("inf")))
 
 
 def _blocking_triples(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, obs_c: Tensor, obs_r: Tensor, obs_valid: Tensor,
@@ -172,19 +202,16 @@ def _pruned_allowed(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, 
     mi, rest = rest % f, rest // f
     ki, bi = rest % k, rest // k
     pose, obst = bi * f + mi, (bi * k + ki) * j + ji  # rows of [B F] and [B K J]
-    ec = ego_c.reshape(b * f, ce, 2).index_select(0, pose)  # [P, Ce, 2]
-    eh = ego_h.reshape(b * f, 2).index_select(0, pose)  # [P, 2]
+    mid, offs = _ego_axis(ego_c, ego_h)
+    em = mid.reshape(b * f, 2).index_select(0, pose)[:, None]  # [P, 1, 2]
+    eo = offs.reshape(b * f, ce).index_select(0, pose)[:, None]  # [P, 1, Ce]
+    eh = ego_h.reshape(b * f, 2).index_select(0, pose)[:, None]  # [P, 1, 2]
     oc = obs_c.reshape(b * k * j, co, 2).index_select(0, obst)  # [P, Co, 2]
-    dx = ec[:, :, None, 0] - oc[:, None, :, 0]  # [P, Ce, Co]
-    dy = ec[:, :, None, 1] - oc[:, None, :, 1]
-    a = dx * eh[:, None, None, 0] + dy * eh[:, None, None, 1]  # along heading
-    b2 = (dx * dx + dy * dy) - a * a  # lateral offset squared
-    touch = (ego_r.index_select(0, bi) + obs_r.reshape(-1).index_select(0, bi * j + ji))[:, None, None]  # radii sum
-    reach = touch + margin_m.index_select(0, bi)[:, None, None]
-    valid = obs_valid.reshape(-1).index_select(0, obst)[:, None, None]
-    blocked = (a < 0) & (b2 < touch * touch) & valid
-    val = arc_s.reshape(-1).index_select(0, pose)[:, None, None] - (a + torch.sqrt((reach * reach - b2).clamp_min(0.0)))
-    val = torch.where(blocked, val, torch.full_like(val, float("inf"))).amin(dim=(1, 2))  # [P]
+    touch = (ego_r.index_select(0, bi) + obs_r.reshape(-1).index_select(0, bi * j + ji))[:, None]  # radii sum
+    es = arc_s.reshape(-1).index_select(0, pose)[:, None]  # [P, 1]
+    val = _allowed_arc(em[..., 0], em[..., 1], eh[..., 0], eh[..., 1], eo, es, oc[..., 0], oc[..., 1], touch,
+                       touch + margin_m.index_select(0, bi)[:, None],
+                       obs_valid.reshape(-1).index_select(0, obst)[:, None]).amin(dim=1)  # [P]
     return allowed.index_copy_(0, idx, val).view(b, k, f, j)
 
 
@@ -297,9 +324,7 @@ class CollisionGuidance:
         head = unit_vector(plan[..., 2:4])
         centre = plan[..., 0:2] + self.cfg.ego_rear_axle_to_center_m * head
         width, length = ego[:, AgentChannel.WIDTH], ego[:, AgentChannel.LENGTH]  # [B]
-        f = plan.shape[1]
-        circles, radius = box_circles(centre, head, width[:, None].expand(-1, f), length[:, None].expand(-1, f),
-                                      self.cfg.circles_per_box)
+        circles, radius = box_circles(centre, head, width[:, None], length[:, None], self.cfg.circles_per_box)
         return circles, radius[:, 0], head
 
     def apply(self, ego_plan: Tensor, batch: Mapping[str, Tensor], neighbours: Optional[Tensor] = None,
@@ -415,18 +440,14 @@ def _runs_into(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_c
     """[B, J] :func:`path_bounds`' ``conflict`` alone: the same arithmetic on the same-time pairs only (frame k
     against the obstacle at time k), K pairs per obstacle instead of K x F. Arguments as :func:`path_bounds`."""
     k = obs_c.shape[1]
-    c, h = ego_c[:, 1:k + 1], ego_h[:, 1:k + 1]  # [B, K, Ce, 2], [B, K, 2]
-    dx = c[:, :, :, None, None, 0] - obs_c[:, :, None, :, :, 0]  # [B, K, Ce, J, Co]
-    dy = c[:, :, :, None, None, 1] - obs_c[:, :, None, :, :, 1]
-    a = dx * h[:, :, None, None, None, 0] + dy * h[:, :, None, None, None, 1]
-    b2 = (dx * dx + dy * dy) - a * a
-    touch = ego_r[:, None, None, None, None] + obs_r[:, None, None, :, None]
-    reach = touch + margin_m[:, None, None, None, None]
-    blocked = (a < 0) & (b2 < touch * touch) & obs_valid[:, :, None, :, None]
+    mid, offs = _ego_axis(ego_c[:, 1:k + 1], ego_h[:, 1:k + 1])  # [B, K, 2], [B, K, Ce]
+    h = ego_h[:, 1:k + 1]
     s = arc_s[:, 1:k + 1]  # [B, K]
-    own = s[:, :, None, None, None] - (a + torch.sqrt((reach * reach - b2).clamp_min(0.0)))
-    own = torch.where(blocked, own, torch.full_like(own, float("inf"))).amin(dim=(2, 4))  # [B, K, J]
-    return (own < s[:, :, None]).any(dim=1)
+    touch = ego_r[:, None, None, None] + obs_r[:, None, :, None]  # [B, 1, J, 1]
+    own = _allowed_arc(mid[:, :, None, None, 0], mid[:, :, None, None, 1], h[:, :, None, None, 0],
+                       h[:, :, None, None, 1], offs[:, :, None, None, :], s[:, :, None, None], obs_c[..., 0],
+                       obs_c[..., 1], touch, touch + margin_m[:, None, None, None], obs_valid[..., None])
+    return (own.amin(dim=-1) < s[:, :, None]).any(dim=1)  # [B, K, J] -> [B, J]
 
 
 def _sized(width: Tensor, length: Tensor) -> Tensor:
