@@ -7,7 +7,6 @@ history buffer, observations, controllers and hydra configs.
 """
 from __future__ import annotations
 
-import os
 import warnings
 from pathlib import Path
 
@@ -17,10 +16,8 @@ import pytest
 pytest.importorskip("nuplan")
 
 import torch  # noqa: E402
-from hydra import compose, initialize_config_dir  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
 
-import nuplan.planning.script.run_simulation as devkit_run_simulation  # noqa: E402
 from nuplan.planning.scenario_builder.nuplan_db.nuplan_scenario_builder import NuPlanScenarioBuilder  # noqa: E402
 from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter  # noqa: E402
 from nuplan.planning.simulation.history.simulation_history_buffer import SimulationHistoryBuffer  # noqa: E402
@@ -41,8 +38,9 @@ from nuplan_pidimt.nuplan.feature_builder import corrected_route, raw_scene_from
 from nuplan_pidimt.nuplan.map_reader import MapReader  # noqa: E402
 from nuplan_pidimt.nuplan.planner import PiDiMTPlanner  # noqa: E402
 
+from tests.helpers.devkit_config import compose_simulation  # noqa: E402
+
 pytestmark = pytest.mark.devkit
-DEVKIT_SIM_CONFIG = str(Path(devkit_run_simulation.__file__).parent / "config" / "simulation")
 
 
 def _write_dataset(root: Path) -> None:
@@ -72,7 +70,7 @@ def load_scenarios(root: Path):
     """The scenarios of ``root``'s val split through the devkit's own scenario-builder config (10 Hz)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "scenario_builder=nuplan",
+        cfg = compose_simulation(["+simulation=closed_loop_nonreactive_agents", "scenario_builder=nuplan",
                         f"scenario_builder.data_root={root / 'nuplan-v1.1' / 'splits' / 'val'}",
                         f"scenario_builder.map_root={root / 'maps'}",
                         f"scenario_builder.sensor_root={root / 'nuplan-v1.1' / 'sensor_blobs'}",
@@ -161,23 +159,8 @@ def test_targets_from_scenario_follow_the_logged_ego(scenario):
     assert float(torch.linalg.norm(tg["agents_future"][0, -1, :2])) == pytest.approx(dist, abs=1e-3)
 
 
-def _compose(overrides, env_root=None):
-    """The devkit's simulation config (its own config dir; the plugin adds ours)."""
-    saved = {k: os.environ.get(k) for k in ("NUPLAN_DATA_ROOT", "NUPLAN_MAPS_ROOT", "NUPLAN_EXP_ROOT")}
-    for k, v in saved.items():
-        if v is None:
-            os.environ[k] = str(env_root or "/tmp")
-    try:
-        with initialize_config_dir(config_dir=DEVKIT_SIM_CONFIG, version_base=None):
-            return compose("default_simulation", overrides=overrides)
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-
-
 def test_planner_pidimt_resolves_through_the_plugin():
-    cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt",
+    cfg = compose_simulation(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt",
                     "planner.pidimt.solver_steps=3", "planner.pidimt.device=cpu"])
     node = cfg.planner.pidimt
     assert node._target_ == "nuplan_pidimt.nuplan.planner.PiDiMTPlanner"
@@ -199,13 +182,13 @@ def test_planner_pidimt_resolves_through_the_plugin():
     ("speed_smoothing", ["+planner.pidimt.speed_smoothing.accept_headway_s=0"],
      {"accept_headway_s": 0.0, "jerk_weight": 10.0})])
 def test_sampler_options_resolve_from_the_overrides_the_readme_gives(config_of, overrides, expected):
-    cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt"] + overrides)
+    cfg = compose_simulation(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt"] + overrides)
     got = getattr(instantiate(cfg.planner.pidimt)._cfg, config_of)
     if expected is None:
         assert got is None
     else:
         assert all(getattr(got, k) == v for k, v in expected.items()), got
-    refine = instantiate(_compose(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt_refine"])
+    refine = instantiate(compose_simulation(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt_refine"])
                          .planner.pidimt_refine)
     assert getattr(refine._cfg, config_of) is None  # the refinement was measured without either
 
@@ -214,7 +197,7 @@ def test_sampler_options_resolve_from_the_overrides_the_readme_gives(config_of, 
     ("closed_loop_nonreactive_agents", "pidimt"), ("closed_loop_reactive_agents", "pidimt"),
     ("closed_loop_nonreactive_agents", "pidimt_refine"), ("closed_loop_reactive_agents", "pdm_style_refine_only")])
 def test_short_closed_loop_simulation(scenario, checkpoint, mode, planner_name):
-    cfg = _compose([f"+simulation={mode}", f"planner={planner_name}",
+    cfg = compose_simulation([f"+simulation={mode}", f"planner={planner_name}",
                     f"planner.{planner_name}.checkpoint_path={checkpoint}", f"planner.{planner_name}.device=cpu",
                     f"planner.{planner_name}.solver_steps=2"])
     planner = instantiate(cfg.planner[planner_name])

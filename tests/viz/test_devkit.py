@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import csv
 import json
-import os
 import warnings
 from pathlib import Path
 
@@ -19,11 +18,9 @@ import pytest
 pytest.importorskip("nuplan")
 pytest.importorskip("matplotlib")
 
-from hydra import compose, initialize_config_dir  # noqa: E402
 from hydra.utils import instantiate  # noqa: E402
 from PIL import Image  # noqa: E402
 
-import nuplan.planning.script.run_simulation as devkit_run_simulation  # noqa: E402
 from nuplan.planning.scenario_builder.nuplan_db.nuplan_scenario_builder import NuPlanScenarioBuilder  # noqa: E402
 from nuplan.planning.scenario_builder.scenario_filter import ScenarioFilter  # noqa: E402
 from nuplan.planning.simulation.simulation import Simulation  # noqa: E402
@@ -35,23 +32,10 @@ from nuplan.planning.utils.multithreading.worker_sequential import Sequential  #
 
 from nuplan_pidimt.viz.draw import COLORS, hex_rgb, world_to_pixel  # noqa: E402
 
+from tests.helpers.devkit_config import compose_simulation  # noqa: E402
+
 pytestmark = pytest.mark.devkit
-DEVKIT_SIM_CONFIG = str(Path(devkit_run_simulation.__file__).parent / "config" / "simulation")
 STEPS = 12
-
-
-def _compose(overrides, env_root):
-    saved = {k: os.environ.get(k) for k in ("NUPLAN_DATA_ROOT", "NUPLAN_MAPS_ROOT", "NUPLAN_EXP_ROOT")}
-    for k, v in saved.items():
-        if v is None:
-            os.environ[k] = str(env_root)
-    try:
-        with initialize_config_dir(config_dir=DEVKIT_SIM_CONFIG, version_base=None):
-            return compose("default_simulation", overrides=overrides)
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
 
 
 def _scenario(root: Path):
@@ -68,7 +52,7 @@ def _scenario(root: Path):
     write_log_db(str(split / "synth_log_0.db"), log)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "scenario_builder=nuplan",
+        cfg = compose_simulation(["+simulation=closed_loop_nonreactive_agents", "scenario_builder=nuplan",
                         f"scenario_builder.data_root={split}", f"scenario_builder.map_root={root / 'maps'}",
                         f"scenario_builder.sensor_root={root / 'nuplan-v1.1' / 'sensor_blobs'}",
                         "scenario_builder.verbose=false"], root)
@@ -112,7 +96,7 @@ def sim_run(tmp_path_factory):
     root = tmp_path_factory.mktemp("viz")
     scenario = _scenario(root)
     # the shipped network (pidimt_refine's default checkpoint): its neighbour predictions are worth drawing
-    cfg = _compose(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt_refine",
+    cfg = compose_simulation(["+simulation=closed_loop_nonreactive_agents", "planner=pidimt_refine",
                     "planner.pidimt_refine.device=cpu", "planner.pidimt_refine.solver_steps=2",
                     "+planner.pidimt_refine.debug_record=true"], root)
     run_dir = root / "exp"
