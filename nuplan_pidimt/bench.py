@@ -244,23 +244,32 @@ def bench_model(preset: str, steps: int, threads: Optional[int] = None, repeats:
                 seed: int = 0, order: Optional[int] = None, use_phnn: Optional[bool] = None,
                 collision: bool = False, smoothing: bool = False, agents: Optional[int] = None,
                 fast: bool = True, against: Optional[str] = None, checkpoint: Optional[str] = None,
-                in_range: Optional[int] = None, compile_steps: bool = False) -> List[Dict[str, object]]:
+                in_range: Optional[int] = None, compile_steps: bool = False,
+                compare_in_range: Optional[int] = None) -> List[Dict[str, object]]:
     """One planning call's latency; see the module docstring. ``collision``: with the collision constraint
     (``CollisionGuidanceConfig`` defaults, as ``planner=pidimt`` runs it) on the random scene; ``smoothing``: with
     the speed smoothing (``SpeedSmoothingConfig`` defaults); ``agents``: a crowd of that many valid neighbours;
     ``fast=False``: the reference path; ``against``: a Diffusion Planner checkout timed alternately with ours;
-    ``checkpoint``: time that network (its trained weights, so realistic plans for the constraint) instead.
+    ``checkpoint``: time that network (its trained weights, so realistic plans for the constraint) instead;
+    ``compare_in_range``: with ``in_range``, the same call on a crowd of that many agents in range, timed
+    alternately with it (the crowd ratio of the planning call, both calls seeing the same machine state).
 
-    :returns: our line, and with ``against`` Diffusion Planner's line and the ratio line.
+    :returns: our line, and with ``against`` Diffusion Planner's line and the ratio line; with
+        ``compare_in_range`` the line of the second crowd and the ratio line (second / first).
     """
     if repeats < 1 or warmup < 0:
         raise ValueError(f"need repeats >= 1, warmup >= 0; got {repeats}, {warmup}")
     n_threads = _set_threads(threads)
     if compile_steps and warmup < 1:
         raise ValueError("--compile needs --warmup >= 1 (the first call compiles)")
+    if compare_in_range is not None and (in_range is None or against is not None):
+        raise ValueError("--compare-in-range needs --in-range and excludes --against")
     call, model, batch = _planning_call(preset, steps, seed, order, use_phnn, collision, smoothing, agents, fast,
                                         checkpoint, in_range, compile_steps)
     other = None
+    if compare_in_range is not None:
+        other, _, other_batch = _planning_call(preset, steps, seed, order, use_phnn, collision, smoothing, agents,
+                                               fast, checkpoint, compare_in_range, compile_steps)
     if against is not None:
         from nuplan_pidimt.bench_against import diffusion_planner_call
 
@@ -281,6 +290,13 @@ def bench_model(preset: str, steps: int, threads: Optional[int] = None, repeats:
             "torch": torch.__version__, "load": _load()}
     if other is None:
         return [ours]
+    if compare_in_range is not None:
+        crowd = {**ours, **other_timing, "agents": int(other_batch["agents_past_mask"][0, 1:, -1].sum()),
+                 "in_range": compare_in_range, "load": _load()}
+        ratio = {"crowd_ratio_median": round(other_timing["median_ms"] / timing["median_ms"], 3),
+                 "crowd_ratio_cpu_median": round(other_timing["cpu_median_ms"] / timing["cpu_median_ms"], 3),
+                 "in_range": [in_range, compare_in_range]}
+        return [ours, crowd, ratio]
     theirs = {"system": "diffusion_planner", **other_info, "steps": steps, "threads": n_threads, **other_timing,
               "repeats": repeats, "torch": torch.__version__, "load": _load()}
     ratio = {"ratio_median": round(timing["median_ms"] / other_timing["median_ms"], 3),
@@ -492,6 +508,9 @@ def _parser() -> argparse.ArgumentParser:
     m.add_argument("--order", type=int, default=None, choices=(1, 2, 3), help="DPM-Solver++ order (default: preset)")
     m.add_argument("--compile", action="store_true",
                    help="the fast path's steps through torch.compile (PiDiMT.compile_inference; warm-up compiles)")
+    m.add_argument("--compare-in-range", metavar="N", type=int, default=None,
+                   help="with --in-range: also time the call with N agents in range, alternating, and print the "
+                        "crowd ratio (N's time / --in-range's)")
     m.add_argument("--against", metavar="PATH", default=None,
                    help="also time Diffusion Planner's network from its checkout at PATH, alternating with ours")
     pr = sub.add_parser("profile", help="where one planning call's time goes, per stage")
@@ -512,7 +531,7 @@ def main(argv: Optional[List[str]] = None) -> int:
             for line in bench_model(args.preset, args.steps, args.threads, args.repeats, args.warmup, args.seed,
                                     args.order, False if args.no_phnn else None, args.collision, args.smoothing,
                                     args.agents, not args.reference, args.against, args.checkpoint,
-                                    args.in_range, args.compile):
+                                    args.in_range, args.compile, args.compare_in_range):
                 print(json.dumps(line), flush=True)
         elif args.what == "profile":
             print(json.dumps(bench_profile(args.preset, args.steps, args.threads, args.repeats, args.warmup,

@@ -134,3 +134,16 @@ def test_bench_profile_reference_and_in_range(capsys: pytest.CaptureFixture) -> 
     rec = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert rec["in_range"] == 60 and 20 <= rec["agents"] <= 32  # the features keep the nearest 32
     assert bench.main(["model", "--preset", "small", "--in-range", "60", "--agents", "5"]) == 2
+
+
+def test_bench_model_compare_in_range_prints_both_crowds_and_their_ratio(capsys: pytest.CaptureFixture) -> None:
+    assert bench.main(["model", "--preset", "small", "--steps", "2", "--repeats", "2", "--warmup", "0",
+                       "--collision", "--in-range", "10", "--compare-in-range", "80"]) == 0
+    first, second, ratio = [json.loads(ln) for ln in capsys.readouterr().out.strip().splitlines()]
+    assert first["in_range"] == 10 and second["in_range"] == 80 and ratio["in_range"] == [10, 80]
+    assert first["agents"] <= 10 and second["agents"] == 32  # the features keep the nearest 32 of 80
+    assert ratio["crowd_ratio_median"] == round(second["median_ms"] / first["median_ms"], 3)
+    assert ratio["crowd_ratio_cpu_median"] == round(second["cpu_median_ms"] / first["cpu_median_ms"], 3)
+    for bad in (["--compare-in-range", "80"], ["--in-range", "10", "--compare-in-range", "80", "--against", "x"]):
+        assert bench.main(["model", "--preset", "small", "--steps", "2", *bad]) == 2
+        assert "--compare-in-range" in capsys.readouterr().err
