@@ -95,8 +95,8 @@ def path_bounds(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_
 
     Pairs every obstacle position at time k with every ego pose m of the path (m = 0..F-1, any time). With
     ``prune`` (default) only the (time, pose, obstacle) triples that a conservative box-level test cannot rule
-    out are paired circle by circle (:func:`_blocking_triples`; a few per cent of them in a crowd), with the
-    same arithmetic on the same values: the same bounds as ``prune=False``, which pairs them all (and which
+    out are paired circle by circle (:func:`_blocking_triples`; a few per cent of them in a crowd): the same
+    bounds, to float rounding, as ``prune=False``, which pairs them all (and which
     ``prune`` also does below :data:`_PRUNE_MIN_PAIRS` circle pairs, where fewer operations cost less). The ego
     circles of a pose lie on its heading axis and share one lateral offset from an obstacle circle
     (:func:`_ego_axis`, :func:`_allowed_arc`), so the work is per obstacle circle, not per circle pair.
@@ -117,13 +117,21 @@ def path_bounds(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_
         frames = torch.arange(1, k + 1, device=obs_c.device)
         own = allowed[:, torch.arange(k, device=obs_c.device), frames]  # [B, K, J]: obstacle at k vs frame k
         return bound, (own < arc_s[:, 1:k + 1, None]).any(dim=1)
+    bsz, _, j, co, _ = obs_c.shape
+    f = ego_c.shape[1]
     mid, offs = _ego_axis(ego_c, ego_h)  # [B, F, 2], [B, F, Ce]
-    touch = ego_r[:, None, None, None, None] + obs_r[:, None, None, :, None]  # [B, 1, 1, J, 1] radii sum
-    allowed = _allowed_arc(  # [B, K, F, J, Co] -> [B, K, F, J] over circle pairs
-        mid[:, None, :, None, None, 0], mid[:, None, :, None, None, 1], ego_h[:, None, :, None, None, 0],
-        ego_h[:, None, :, None, None, 1], offs[:, None, :, None, None, :], arc_s[:, None, :, None, None],
-        obs_c[:, :, None, :, :, 0], obs_c[:, :, None, :, :, 1], touch, touch + margin_m[:, None, None, None, None],
-        obs_valid[:, :, None, :, None]).amin(dim=-1)
+    # obstacle circles projected on every pose's heading and its normal: one [K J Co, 2] x [2, F] product each
+    flat = obs_c.reshape(bsz, k * j * co, 2)
+    along = torch.bmm(flat, ego_h.transpose(1, 2)).view(bsz, k, j, co, f)  # n . h_m
+    normal = torch.stack([ego_h[..., 1], -ego_h[..., 0]], dim=1)  # [B, 2, F]: n x h_m = n . (hy, -hx)
+    across = torch.bmm(flat, normal).view(bsz, k, j, co, f)
+    mh = (mid * ego_h).sum(-1)  # [B, F] mid . h
+    mc = mid[..., 0] * ego_h[..., 1] - mid[..., 1] * ego_h[..., 0]  # [B, F] mid x h
+    touch = ego_r[:, None, None, None, None] + obs_r[:, None, :, None, None]  # [B, 1, J, 1, 1] radii sum
+    allowed = _allowed_arc(  # [B, K, J, Co, F] -> [B, K, J, F] over circle pairs
+        mh[:, None, None, None] - along, mc[:, None, None, None] - across, offs[:, None, None, None],
+        arc_s[:, None, None, None], touch, touch + margin_m[:, None, None, None, None],
+        obs_valid[:, :, :, None, None]).amin(dim=3).transpose(2, 3)  # [B, K, F, J]
     bound = allowed.amin(dim=2)  # [B, K, J] over path poses
     frames = torch.arange(1, k + 1, device=obs_c.device)
     own = allowed[:, torch.arange(k, device=obs_c.device), frames]  # [B, K, J]: obstacle at k vs frame k
@@ -140,27 +148,25 @@ def _ego_axis(ego_c: Tensor, ego_h: Tensor) -> Tuple[Tensor, Tensor]:
     return mid, rel[..., 0] * ego_h[..., None, 0] + rel[..., 1] * ego_h[..., None, 1]
 
 
-def _allowed_arc(mx: Tensor, my: Tensor, hx: Tensor, hy: Tensor, offs: Tensor, arc_s: Tensor, nx: Tensor,
-                 ny: Tensor, touch: Tensor, reach: Tensor, valid: Tensor) -> Tensor:
+def _allowed_arc(a0: Tensor, lat: Tensor, offs: Tensor, arc_s: Tensor, touch: Tensor, reach: Tensor,
+                 valid: Tensor) -> Tensor:
     """Step 2 for pose-obstacle circle pairs, elementwise (all arguments broadcast; ``offs`` has a last axis Ce).
 
-    With ``d = mid - n``, ``a0 = d . h`` and the lateral offset ``l = d x h`` (the same for every ego circle on
-    the axis), ego circle ``i`` is blocked when ``a0 + o_i < 0`` and ``l^2 < touch^2``; it allows the arc length
-    ``s - (a0 + o_i + sqrt(reach^2 - l^2))``, smallest for the largest blocked ``o_i``. :returns: the allowed
-    arc length over the ego circles, +inf where none is blocked.
+    With ``a0 = (mid - n) . h`` (along the heading, from the obstacle circle to the ego axis midpoint) and the
+    lateral offset ``lat = (mid - n) x h`` (the same for every ego circle on the axis), ego circle ``i`` is
+    blocked when ``a0 + o_i < 0`` and ``lat^2 < touch^2``; it allows the arc length
+    ``s - (a0 + o_i + sqrt(reach^2 - lat^2))``, smallest for the largest blocked ``o_i``.
+
+    :returns: the allowed arc length over the ego circles, +inf where none is blocked.
     """
-    dx, dy = mx - nx, my - ny
-    a0 = dx * hx + dy * hy  # along the heading, from the obstacle circle to the ego axis midpoint
-    lat = dx * hy - dy * hx
     lat2 = lat * lat
-    behind = -a0  # ego circle i blocked when o_i < -a0
     off = offs[..., 0]
-    blocked = (off < behind) & (lat2 < touch * touch) & valid
+    blocked = (a0 < -off) & (lat2 < touch * touch) & valid
     for i in range(1, offs.shape[-1]):  # ascending: the largest blocked offset wins
         o_i = offs[..., i]
-        off = torch.where(o_i < behind, o_i, off)
+        off = torch.where(a0 < -o_i, o_i, off)
     val = arc_s - (a0 + off + torch.sqrt((reach * reach - lat2).clamp_min(0.0)))
-    return torch.where(blocked, val, torch.full_like(val, float("inf")))
+    return torch.where(blocked, val, float("inf"))
 
 
 def _blocking_triples(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, obs_c: Tensor, obs_r: Tensor, obs_valid: Tensor,
@@ -203,14 +209,17 @@ def _pruned_allowed(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, 
     ki, bi = rest % k, rest // k
     pose, obst = bi * f + mi, (bi * k + ki) * j + ji  # rows of [B F] and [B K J]
     mid, offs = _ego_axis(ego_c, ego_h)
-    em = mid.reshape(b * f, 2).index_select(0, pose)[:, None]  # [P, 1, 2]
+    em = mid.reshape(b * f, 2).index_select(0, pose)  # [P, 2]
     eo = offs.reshape(b * f, ce).index_select(0, pose)[:, None]  # [P, 1, Ce]
-    eh = ego_h.reshape(b * f, 2).index_select(0, pose)[:, None]  # [P, 1, 2]
+    eh = ego_h.reshape(b * f, 2).index_select(0, pose)  # [P, 2]
     oc = obs_c.reshape(b * k * j, co, 2).index_select(0, obst)  # [P, Co, 2]
+    along = torch.bmm(oc, eh[:, :, None])[..., 0]  # [P, Co] n . h
+    across = torch.bmm(oc, torch.stack([eh[:, 1], -eh[:, 0]], dim=1)[:, :, None])[..., 0]  # n x h
+    mh = (em * eh).sum(-1)[:, None]  # [P, 1]
+    mc = (em[:, 0] * eh[:, 1] - em[:, 1] * eh[:, 0])[:, None]
     touch = (ego_r.index_select(0, bi) + obs_r.reshape(-1).index_select(0, bi * j + ji))[:, None]  # radii sum
     es = arc_s.reshape(-1).index_select(0, pose)[:, None]  # [P, 1]
-    val = _allowed_arc(em[..., 0], em[..., 1], eh[..., 0], eh[..., 1], eo, es, oc[..., 0], oc[..., 1], touch,
-                       touch + margin_m.index_select(0, bi)[:, None],
+    val = _allowed_arc(mh - along, mc - across, eo, es, touch, touch + margin_m.index_select(0, bi)[:, None],
                        obs_valid.reshape(-1).index_select(0, obst)[:, None]).amin(dim=1)  # [P]
     return allowed.index_copy_(0, idx, val).view(b, k, f, j)
 
@@ -444,9 +453,11 @@ def _runs_into(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_c
     h = ego_h[:, 1:k + 1]
     s = arc_s[:, 1:k + 1]  # [B, K]
     touch = ego_r[:, None, None, None] + obs_r[:, None, :, None]  # [B, 1, J, 1]
-    own = _allowed_arc(mid[:, :, None, None, 0], mid[:, :, None, None, 1], h[:, :, None, None, 0],
-                       h[:, :, None, None, 1], offs[:, :, None, None, :], s[:, :, None, None], obs_c[..., 0],
-                       obs_c[..., 1], touch, touch + margin_m[:, None, None, None], obs_valid[..., None])
+    mx, my = mid[:, :, None, None, 0], mid[:, :, None, None, 1]  # [B, K, 1, 1]
+    hx, hy = h[:, :, None, None, 0], h[:, :, None, None, 1]
+    dx, dy = mx - obs_c[..., 0], my - obs_c[..., 1]  # [B, K, J, Co]
+    own = _allowed_arc(dx * hx + dy * hy, dx * hy - dy * hx, offs[:, :, None, None, :], s[:, :, None, None], touch,
+                       touch + margin_m[:, None, None, None], obs_valid[..., None])
     return (own.amin(dim=-1) < s[:, :, None]).any(dim=1)  # [B, K, J] -> [B, J]
 
 

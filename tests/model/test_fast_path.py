@@ -137,8 +137,9 @@ def test_crowd_encodings_of_the_fast_context() -> None:
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_pruned_pose_pairing_is_the_full_pairing_bit_for_bit(seed: int) -> None:
-    """path_bounds(prune=True) computes only the triples a box-level test keeps: the same bounds, exactly."""
+def test_pruned_pose_pairing_is_the_full_pairing(seed: int) -> None:
+    """path_bounds(prune=True) computes only the triples a box-level test keeps: the same conflicts, the same
+    bounds to float rounding (its projections are per triple, the full pairing's one product per pose)."""
     g = torch.Generator().manual_seed(seed)
     b, k, f, j, c = 2, 12, 13, 60, 3  # 168,480 circle pairs: above _PRUNE_MIN_PAIRS
     step = torch.rand(b, f, 1, generator=g) * 2.0
@@ -160,7 +161,8 @@ def test_pruned_pose_pairing_is_the_full_pairing_bit_for_bit(seed: int) -> None:
     full_bound, full_conflict = collision.path_bounds(*args, prune=False)
     bound, conflict = collision.path_bounds(*args, prune=True)
     assert torch.equal(conflict, full_conflict)
-    assert torch.equal(bound, full_bound)
+    assert torch.equal(torch.isinf(bound), torch.isinf(full_bound))  # the same triples blocked
+    torch.testing.assert_close(bound, full_bound, rtol=0.0, atol=1e-5)
     assert bool(torch.isfinite(full_bound).any()) and bool(full_conflict.any())  # the scene has blocks
 
 
