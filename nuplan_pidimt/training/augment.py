@@ -13,6 +13,15 @@ For each sample, with probability ``p`` and when the ego moves (``|vx| >= min_sp
    perturbation is drawn in the ego's own frame at its current route-frame pose, and the scene is not moved: only
    the ego's current frame, ``ego_current`` and the refitted future change.
 
+**Approach perturbation** (``approach_probability > 0``; off by default): a slow or stopped ego
+(``|vx| < min_speed_mps``), which step 1 never perturbs, is with that probability placed
+``d = v_add * refit_horizon_s / 2`` behind its logged pose along its heading and given ``v_add`` more forward speed
+(``v_add`` uniform in ``[approach_speed_min_mps, approach_speed_max_mps]``); steps 2-3 then refit the first
+``refit_horizon_s`` from that state to the logged future, so the target brakes (about ``v_add / refit_horizon_s``)
+into the logged stop or crawl. These are the states a closed-loop rollout reaches when it comes to a queue or a
+stop line a little too fast: without them the network only ever sees a stopped ego already where the expert
+stopped, and in closed loop creeps through the last metres.
+
 Samples that are not augmented are returned bit-identical. All random draws come from ``generator`` and their
 number does not depend on the data, so a run is reproducible and resumable.
 """
@@ -24,6 +33,7 @@ from typing import Dict, Optional, Tuple
 import torch
 from torch import Tensor
 
+from nuplan_pidimt.config import check_number
 from nuplan_pidimt.schema import (
     AgentChannel,
     Batch,
@@ -54,14 +64,21 @@ class AugmentConfig:
     # FeatureConfig.frame of the batches: "ego" re-centres the scene into the perturbed ego frame (step 3);
     # "route" keeps the route frame and moves only the ego's current state (perturbation in its own frame).
     frame: str = "ego"
+    # approach perturbation of slow / stopped egos (module docstring); 0 = off (and no extra random draws)
+    approach_probability: float = 0.0
+    approach_speed_min_mps: float = 0.5  # [m/s] extra forward speed, uniform in [min, max]
+    approach_speed_max_mps: float = 2.5  # [m/s]
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.probability <= 1.0:
-            raise ValueError(f"AugmentConfig.probability must be in [0, 1], got {self.probability}")
+        check_number("AugmentConfig", "probability", self.probability, 0, 1)
+        check_number("AugmentConfig", "approach_probability", self.approach_probability, 0, 1)
         for name in ("min_speed_mps", "x_range_m", "y_range_m", "yaw_range_rad", "vx_range_mps", "vy_range_mps",
-                     "ax_range_mps2", "ay_range_mps2"):
-            if getattr(self, name) < 0:
-                raise ValueError(f"AugmentConfig.{name} must be >= 0, got {getattr(self, name)}")
+                     "ax_range_mps2", "ay_range_mps2", "approach_speed_min_mps"):
+            check_number("AugmentConfig", name, getattr(self, name), 0)
+        check_number("AugmentConfig", "approach_speed_max_mps", self.approach_speed_max_mps,
+                     self.approach_speed_min_mps)
+        check_number("AugmentConfig", "refit_horizon_s", self.refit_horizon_s, 0, low_open=True)
+        check_number("AugmentConfig", "future_dt_s", self.future_dt_s, 0, low_open=True)
         if self.frame not in ("ego", "route"):
             raise ValueError(f"AugmentConfig.frame must be 'ego' or 'route', got {self.frame!r}")
         if self.future_dt_s <= 0 or self.refit_horizon_s < 2 * self.future_dt_s:
@@ -131,6 +148,18 @@ class EgoPerturbation:
         noise = (torch.rand(batch_size, 7, generator=generator) * 2.0 - 1.0) * self._half
         return u, noise
 
+    def draw_approach(self, batch_size: int, generator: Optional[torch.Generator]) -> Tuple[Tensor, Tensor]:
+        """(uniform [B] coin flip, perturbation [B, 7] of the approach: x = -d, vx = +v_add, the rest 0); two
+        draws per sample whatever the data."""
+        c = self.cfg
+        u = torch.rand(batch_size, generator=generator)
+        v_add = c.approach_speed_min_mps + torch.rand(batch_size, generator=generator) * (
+            c.approach_speed_max_mps - c.approach_speed_min_mps)
+        noise = torch.zeros(batch_size, 7)
+        noise[:, 0] = -0.5 * v_add * c.refit_steps * c.future_dt_s
+        noise[:, 3] = v_add
+        return u, noise
+
     def __call__(self, batch: Batch, generator: Optional[torch.Generator] = None) -> Batch:
         if not self.cfg.enabled:
             return batch
@@ -143,14 +172,20 @@ class EgoPerturbation:
         if n > t_len:  # the future is shorter than the refit horizon: nothing to refit
             return batch
         need = min(n + 1, t_len)
-        eligible = (u.to(ego.device) < self.cfg.probability) \
-            & (ego[:, EgoChannel.VX].abs() >= self.cfg.min_speed_mps) \
-            & fut_mask[:, :need].all(dim=-1)
+        moving = ego[:, EgoChannel.VX].abs() >= self.cfg.min_speed_mps
+        known = fut_mask[:, :need].all(dim=-1)
+        eligible = (u.to(ego.device) < self.cfg.probability) & moving & known
+        noise = noise.to(ego.device)
+        if self.cfg.approach_probability > 0:
+            ua, approach_noise = self.draw_approach(b, generator)
+            approach = (ua.to(ego.device) < self.cfg.approach_probability) & ~moving & known
+            noise = torch.where(approach[:, None], approach_noise.to(ego.device), noise)
+            eligible = eligible | approach
         idx = torch.nonzero(eligible, as_tuple=False).flatten()
         if idx.numel() == 0:
             return batch
         sub = {k: v[idx] for k, v in batch.items()}
-        sub = self._perturb(sub, noise.to(ego.device)[idx])
+        sub = self._perturb(sub, noise[idx])
         out = {k: v.clone() for k, v in batch.items()}
         for k, v in sub.items():
             out[k][idx] = v

@@ -140,3 +140,58 @@ def test_route_frame_perturbs_the_ego_in_its_own_frame_and_keeps_the_scene() -> 
         assert float(torch.linalg.norm(first - got[AgentChannel.X:AgentChannel.Y + 1])) <= abs(speed) * 0.1 + 0.1
     with pytest.raises(ValueError, match="frame"):
         AugmentConfig(frame="frenet")
+
+
+def _stopped_batch(n: int = 6) -> dict:
+    """Egos stopped at the origin (heading +x) whose logged futures stay there."""
+    batch = _batch(n)
+    batch["ego_current"][:, EgoChannel.VX:EgoChannel.AY + 1] = 0.0
+    batch["agents_past"][:, 0, -1, AgentChannel.VX:AgentChannel.VY + 1] = 0.0
+    batch["agents_future"][:, 0] = 0.0
+    batch["agents_future_mask"][:, 0] = True
+    return batch
+
+
+def test_approach_places_a_stopped_ego_behind_its_stop_and_brakes_into_it() -> None:
+    """The approach perturbation (hand-computed): d = v_add * T / 2 behind, v_add more speed; in the perturbed frame
+    the refitted future is the quintic p(t) = v_add T (tau - tau^3 + tau^4 / 2), tau = t / T, which rises
+    monotonically to the logged stop at d and stays there."""
+    cfg = AugmentConfig(probability=0.0, approach_probability=1.0, refit_horizon_s=2.0,
+                        future_dt_s=TINY_FEATURES.future_dt_s)
+    aug = EgoPerturbation(cfg)
+    batch = _stopped_batch()
+    g = torch.Generator().manual_seed(7)
+    aug.draw(6, g)  # the plain perturbation's draws come first
+    _, noise = aug.draw_approach(6, g)
+    out = aug(batch, generator=torch.Generator().manual_seed(7))
+    validate_batch(out, TINY_FEATURES, require_targets=True)
+    dt, n = cfg.future_dt_s, cfg.refit_steps
+    for i in range(6):
+        v_add = float(out["ego_current"][i, EgoChannel.VX])
+        assert 0.5 <= v_add <= 2.5 and v_add == pytest.approx(float(noise[i, 3]))
+        d = 0.5 * v_add * 2.0
+        x = out["agents_future"][i, 0, :, 0]
+        tau = torch.arange(1, n + 1, dtype=torch.float64) * dt / 2.0
+        expected = v_add * 2.0 * (tau - tau ** 3 + 0.5 * tau ** 4)
+        torch.testing.assert_close(x[:n].double(), expected, rtol=0.0, atol=1e-4)
+        assert float(x[n - 1]) == pytest.approx(d, abs=1e-4) and bool((x[n:] - d).abs().max() < 1e-4)
+        assert bool((x[1:] - x[:-1] >= -1e-6).all())  # never backwards
+        assert float(out["agents_future"][i, 0, :, 1].abs().max()) < 1e-5  # straight along the heading
+    # moving egos are left to the plain perturbation (here probability 0: unchanged)
+    moving = _batch()
+    moving["ego_current"][:, EgoChannel.VX] = 5.0
+    same = aug(moving, generator=torch.Generator().manual_seed(7))
+    assert all(torch.equal(same[k], moving[k]) for k in moving)
+
+
+def test_approach_draws_do_not_depend_on_the_data_and_bad_values_are_refused() -> None:
+    cfg = AugmentConfig(probability=0.5, approach_probability=0.5, future_dt_s=TINY_FEATURES.future_dt_s)
+    g1, g2 = torch.Generator().manual_seed(4), torch.Generator().manual_seed(4)
+    EgoPerturbation(cfg)(_batch(), generator=g1)
+    EgoPerturbation(cfg)(_stopped_batch(), generator=g2)
+    assert torch.equal(g1.get_state(), g2.get_state())
+    for bad in ({"approach_probability": float("nan")}, {"approach_probability": 1.5},
+                {"approach_speed_max_mps": float("inf")}, {"approach_speed_max_mps": 0.2},
+                {"probability": float("nan")}, {"y_range_m": float("nan")}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            AugmentConfig(**bad)

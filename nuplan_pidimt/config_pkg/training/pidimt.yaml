@@ -55,6 +55,10 @@ augment:                        # Diffusion Planner's ego-state perturbation + q
   ay_range_mps2: 0.1            # [m/s^2]
   refit_horizon_s: 2.0          # [s] first part of the ego future refitted with a quintic
   future_dt_s: 0.1              # [s] overwritten with the feature config's future_dt_s
+  approach_probability: 0.0     # slow / stopped egos placed behind their stop with more speed (0 = off;
+                                # nuplan_pidimt/training/augment.py)
+  approach_speed_min_mps: 0.5   # [m/s] extra forward speed of an approach, uniform in [min, max]
+  approach_speed_max_mps: 2.5   # [m/s]
 
 ema_decay: 0.999
 epochs: 10
