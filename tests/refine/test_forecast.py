@@ -92,3 +92,34 @@ def test_lane_following_without_lanes_is_refused_and_unknown_modes_named():
         forecast_agents(agent_on_arc(0.0, 10.0), 10, DT, mode="lane_following")
     with pytest.raises(ValueError, match="unknown mode 'curvy'"):
         forecast_agents(agent_on_arc(0.0, 10.0), 10, DT, mode="curvy")
+
+
+def _overlapping_connectors():
+    """A junction's two connectors from one lane end (the origin, heading +x): straight on for 30 m, and a left
+    turn of radius 15 m (centre (0, 15)) that leaves tangentially, so the two overlap over their first metres."""
+    straight = np.array([[0.0, 0.0], [30.0, 0.0]])
+    theta = np.linspace(-np.pi / 2, 0.0, 200)
+    left = np.stack([15.0 * np.cos(theta), 15.0 + 15.0 * np.sin(theta)], axis=-1)
+    return LaneIndex([LaneItem(shapely.LineString(b).buffer(1.75, cap_style="flat"), b, 15.0, name)
+                      for b, name in ((left, "left"), (straight, "straight"))])
+
+
+def _vehicle(x, y, heading, speed):
+    return AgentsArray(np.array([[x, y, heading, speed * np.cos(heading), speed * np.sin(heading)]]),
+                       np.array([[4.8, 2.0]]), np.array([AgentType.VEHICLE]))
+
+
+def test_lane_following_on_overlapping_connectors_takes_the_one_the_vehicle_drives():
+    lanes = _overlapping_connectors()
+    # 1 m in, heading straight: in both connectors (the turn's direction there is 1/15 rad off): straight on,
+    # 16 m along it at 2 s
+    f = forecast_agents(_vehicle(1.0, 0.0, 0.0, 8.0), 20, DT, mode="lane_following", lanes=lanes)
+    assert np.allclose(f.poses[0, 20, :2], [17.0, 0.0], atol=0.05)
+    # 20 degrees into the turn (x = 15 sin 20°, y = 15 (1 - cos 20°): 0.9 m off the straight connector's axis,
+    # inside both), heading along the turn: it stays on the arc, 8 m further at 1 s (8 / 15 rad)
+    a = np.deg2rad(20.0)
+    f = forecast_agents(_vehicle(15.0 * np.sin(a), 15.0 * (1 - np.cos(a)), a, 8.0), 10, DT, mode="lane_following",
+                        lanes=lanes)
+    b = a + 8.0 / 15.0
+    assert np.allclose(f.poses[0, 10, :2], [15.0 * np.sin(b), 15.0 * (1 - np.cos(b))], atol=0.3)
+    assert np.hypot(f.poses[0, 10, 0], f.poses[0, 10, 1] - 15.0) == pytest.approx(15.0, abs=0.1)  # on the arc
