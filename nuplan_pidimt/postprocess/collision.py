@@ -120,13 +120,12 @@ def path_bounds(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_
     bsz, _, j, co, _ = obs_c.shape
     f = ego_c.shape[1]
     mid, offs = _ego_axis(ego_c, ego_h)  # [B, F, 2], [B, F, Ce]
+    mh, mc = _axis_terms(mid, ego_h)  # [B, F]
     # obstacle circles projected on every pose's heading and its normal: one [K J Co, 2] x [2, F] product each
     flat = obs_c.reshape(bsz, k * j * co, 2)
     along = torch.bmm(flat, ego_h.transpose(1, 2)).view(bsz, k, j, co, f)  # n . h_m
     normal = torch.stack([ego_h[..., 1], -ego_h[..., 0]], dim=1)  # [B, 2, F]: n x h_m = n . (hy, -hx)
     across = torch.bmm(flat, normal).view(bsz, k, j, co, f)
-    mh = (mid * ego_h).sum(-1)  # [B, F] mid . h
-    mc = mid[..., 0] * ego_h[..., 1] - mid[..., 1] * ego_h[..., 0]  # [B, F] mid x h
     touch = ego_r[:, None, None, None, None] + obs_r[:, None, :, None, None]  # [B, 1, J, 1, 1] radii sum
     allowed = _allowed_arc(  # [B, K, J, Co, F] -> [B, K, J, F] over circle pairs
         mh[:, None, None, None] - along, mc[:, None, None, None] - across, offs[:, None, None, None],
@@ -146,6 +145,14 @@ def _ego_axis(ego_c: Tensor, ego_h: Tensor) -> Tuple[Tensor, Tensor]:
     mid = 0.5 * (ego_c[..., 0, :] + ego_c[..., -1, :])  # [B, F, 2]
     rel = ego_c - mid.unsqueeze(-2)  # [B, F, Ce, 2]
     return mid, rel[..., 0] * ego_h[..., None, 0] + rel[..., 1] * ego_h[..., None, 1]
+
+
+def _axis_terms(mid: Tensor, ego_h: Tensor) -> Tuple[Tensor, Tensor]:
+    """(mid . h, mid x h) [...] of axis midpoints [..., 2] and unit headings [..., 2]: with an obstacle circle's
+    projections ``n . h`` and ``n x h`` they give :func:`_allowed_arc`'s ``a0 = mid . h - n . h`` and
+    ``lat = mid x h - n x h``."""
+    return ((mid[..., 0] * ego_h[..., 0] + mid[..., 1] * ego_h[..., 1]),
+            (mid[..., 0] * ego_h[..., 1] - mid[..., 1] * ego_h[..., 0]))
 
 
 def _allowed_arc(a0: Tensor, lat: Tensor, offs: Tensor, arc_s: Tensor, touch: Tensor, reach: Tensor,
@@ -215,8 +222,7 @@ def _pruned_allowed(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, 
     oc = obs_c.reshape(b * k * j, co, 2).index_select(0, obst)  # [P, Co, 2]
     along = torch.bmm(oc, eh[:, :, None])[..., 0]  # [P, Co] n . h
     across = torch.bmm(oc, torch.stack([eh[:, 1], -eh[:, 0]], dim=1)[:, :, None])[..., 0]  # n x h
-    mh = (em * eh).sum(-1)[:, None]  # [P, 1]
-    mc = (em[:, 0] * eh[:, 1] - em[:, 1] * eh[:, 0])[:, None]
+    mh, mc = (v[:, None] for v in _axis_terms(em, eh))  # [P, 1]
     touch = (ego_r.index_select(0, bi) + obs_r.reshape(-1).index_select(0, bi * j + ji))[:, None]  # radii sum
     es = arc_s.reshape(-1).index_select(0, pose)[:, None]  # [P, 1]
     val = _allowed_arc(mh - along, mc - across, eo, es, touch, touch + margin_m.index_select(0, bi)[:, None],
@@ -383,7 +389,7 @@ class CollisionGuidance:
             idx = near.nonzero()[:, 0]
             if idx.numel():
                 hit = _runs_into(ego_c, ego_r, ego_h, arc[:, :tc + 1], obs_c[:, :, idx], obs_r[:, idx],
-                                 obs_valid[:, :, idx], margin)  # [B, J'] exactly path_bounds' conflict
+                                 obs_valid[:, :, idx], margin)  # [B, J'] path_bounds' conflict (to rounding)
                 idx = idx[hit.any(0)]
             if idx.numel() == 0:
                 break
@@ -446,18 +452,20 @@ def _near_path(ego_c: Tensor, ego_r: Tensor, obs_c: Tensor, obs_r: Tensor, obs_v
 
 def _runs_into(ego_c: Tensor, ego_r: Tensor, ego_h: Tensor, arc_s: Tensor, obs_c: Tensor, obs_r: Tensor,
                obs_valid: Tensor, margin_m: Tensor) -> Tensor:
-    """[B, J] :func:`path_bounds`' ``conflict`` alone: the same arithmetic on the same-time pairs only (frame k
-    against the obstacle at time k), K pairs per obstacle instead of K x F. Arguments as :func:`path_bounds`."""
+    """[B, J] :func:`path_bounds`' ``conflict`` alone, on the same-time pairs only (frame k against the obstacle at
+    time k), K pairs per obstacle instead of K x F: the same test, its projections per element instead of
+    path_bounds' batched products, so equal to float rounding. Arguments as :func:`path_bounds`."""
     k = obs_c.shape[1]
-    mid, offs = _ego_axis(ego_c[:, 1:k + 1], ego_h[:, 1:k + 1])  # [B, K, 2], [B, K, Ce]
-    h = ego_h[:, 1:k + 1]
+    h = ego_h[:, 1:k + 1]  # [B, K, 2]
+    mid, offs = _ego_axis(ego_c[:, 1:k + 1], h)  # [B, K, 2], [B, K, Ce]
+    mh, mc = _axis_terms(mid, h)  # [B, K]
     s = arc_s[:, 1:k + 1]  # [B, K]
     touch = ego_r[:, None, None, None] + obs_r[:, None, :, None]  # [B, 1, J, 1]
-    mx, my = mid[:, :, None, None, 0], mid[:, :, None, None, 1]  # [B, K, 1, 1]
-    hx, hy = h[:, :, None, None, 0], h[:, :, None, None, 1]
-    dx, dy = mx - obs_c[..., 0], my - obs_c[..., 1]  # [B, K, J, Co]
-    own = _allowed_arc(dx * hx + dy * hy, dx * hy - dy * hx, offs[:, :, None, None, :], s[:, :, None, None], touch,
-                       touch + margin_m[:, None, None, None], obs_valid[..., None])
+    hx, hy = h[:, :, None, None, 0], h[:, :, None, None, 1]  # [B, K, 1, 1]
+    nx, ny = obs_c[..., 0], obs_c[..., 1]  # [B, K, J, Co]
+    own = _allowed_arc(mh[:, :, None, None] - (nx * hx + ny * hy), mc[:, :, None, None] - (nx * hy - ny * hx),
+                       offs[:, :, None, None, :], s[:, :, None, None], touch, touch + margin_m[:, None, None, None],
+                       obs_valid[..., None])
     return (own.amin(dim=-1) < s[:, :, None]).any(dim=1)  # [B, K, J] -> [B, J]
 
 
