@@ -81,7 +81,7 @@ class AugmentConfig:
         check_number("AugmentConfig", "future_dt_s", self.future_dt_s, 0, low_open=True)
         if self.frame not in ("ego", "route"):
             raise ValueError(f"AugmentConfig.frame must be 'ego' or 'route', got {self.frame!r}")
-        if self.future_dt_s <= 0 or self.refit_horizon_s < 2 * self.future_dt_s:
+        if self.refit_horizon_s < 2 * self.future_dt_s:  # both > 0: checked above
             raise ValueError(f"AugmentConfig needs refit_horizon_s >= 2 * future_dt_s > 0, got "
                              f"{self.refit_horizon_s}, {self.future_dt_s}")
 
