@@ -431,6 +431,9 @@ class ModelConfig(SerialisationMixin):
     # shortcut of imitation planners. Evaluation and the planner always see the full state; PHNN always reads
     # the true history (its a_wavg and initial momentum are physics, not a learned shortcut).
     ego_state_dropout: float = 0.0
+    # Add the lead conditioning (nuplan_pidimt.model.lead: the nearest object in the ego's corridor ahead, now
+    # and in 1 and 2 s at constant velocity) to the condition y. Off in the paper's presets.
+    lead_conditioning: bool = False
     mamba: MambaConfig = field(default_factory=MambaConfig)
     moe: MoEConfig = field(default_factory=MoEConfig)
     diffusion: DiffusionConfig = field(default_factory=DiffusionConfig)
@@ -453,6 +456,7 @@ class ModelConfig(SerialisationMixin):
         _check("cross_attn" in self.block_order, "ModelConfig.block_order must contain 'cross_attn' "
                                                  "(the decoder's only view of the scene)")
         check_number("ModelConfig", "ego_state_dropout", self.ego_state_dropout, 0, 1)
+        check_bool("ModelConfig", "lead_conditioning", self.lead_conditioning)
 
     @property
     def uses_mamba(self) -> bool:

@@ -8,6 +8,8 @@ Pipeline (inputs already normalised by :class:`~nuplan_pidimt.model.normalizer.S
     each token += Linear(7-d positional-semantic vector: x, y, cos, sin, one-hot(agent, static, lane))
     fusion: encoder_depth pre-LN self-attention blocks over the A + S + L tokens (key padding mask)
     route   [B, R, P, 12] --Mixer over points--> [B, R, d] route tokens (+ lane pos-emb); masked mean -> [B, d]
+    lead    (ModelConfig.lead_conditioning) the nearest object in the ego's corridor -> [B, d], added to the
+            route vector (nuplan_pidimt.model.lead)
 
 Masking: inside a Mixer encoder the unobserved frames / points are zeroed before every token-mixing step and
 after it, and pooling is a masked mean, so a valid token's encoding depends only on its own valid rows. A token
@@ -33,6 +35,7 @@ from torch import Tensor, nn
 
 from nuplan_pidimt.config import ModelConfig
 from nuplan_pidimt.model.layers import MLP, Attention, masked_mean
+from nuplan_pidimt.model.lead import LeadEmbedding
 from nuplan_pidimt.schema import AgentChannel, EgoChannel, LaneChannel, StaticChannel
 
 AGENT_KINEMATIC = slice(AgentChannel.X, AgentChannel.LENGTH + 1)  # 8 kinematic channels
@@ -209,6 +212,7 @@ class SceneEncoder(nn.Module):
         self.lane_encoder = LaneEncoder(cfg, use_speed_limit=True)
         self.route_encoder = LaneEncoder(cfg, use_speed_limit=False)
         self.route_out = MLP(d, hidden, d, cfg.dropout)
+        self.lead = LeadEmbedding(d, hidden, cfg.dropout) if cfg.lead_conditioning else None
         self.pos_emb = nn.Linear(7, d)
         self.fusion = nn.ModuleList(FusionBlock(d, cfg.num_heads, cfg.mlp_ratio, cfg.dropout)
                                     for _ in range(cfg.encoder_depth))
@@ -272,6 +276,8 @@ class SceneEncoder(nn.Module):
         h_route = _mask_rows(h_route + self.pos_emb(_pos_semantic(
             _lane_pose(raw["route_lanes"], norm["route_lanes"]), MODALITY_LANE)), route_mask)
         route = self.route_out(masked_mean(h_route, route_mask, dim=1))  # [B, d]
+        if self.lead is not None:  # 6. the lead in the ego's corridor, from the physical batch
+            route = route + self.lead(raw)
         memory = torch.cat([tokens, h_route], dim=1)  # [B, M, d]
         memory_mask = torch.cat([mask, route_mask], dim=1)  # [B, M]
         return memory, memory_mask, route, agent_valid

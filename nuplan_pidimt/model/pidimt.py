@@ -136,6 +136,10 @@ class PiDiMT(nn.Module):
     :param condition_on_scene: add the pooled scene state to the conditioning vector y (default True).
     """
 
+    # state-dict prefixes of modules whose output starts at zero: ``init_from`` a checkpoint without them starts
+    # them at their initialisation, so the fine-tuned network starts as the one it came from
+    ZERO_START_PREFIXES = ("encoder.lead.",)
+
     def __init__(self, cfg: ModelConfig, condition_on_scene: bool = True) -> None:
         super().__init__()
         if not isinstance(cfg, ModelConfig):

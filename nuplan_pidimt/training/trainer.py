@@ -484,6 +484,14 @@ class Trainer:
         (:meth:`_norm_stats`), else the training cache's.
         """
         state = ckpt.ema_state_dict or ckpt.state_dict
+        own = self.model.state_dict()
+        # modules that start at zero output (the lead conditioning) may be absent: they start from their init
+        new_ok = tuple(getattr(self.model, "ZERO_START_PREFIXES", ()))
+        missing = [k for k in own if k not in state]
+        if missing and new_ok and all(k.startswith(new_ok) for k in missing):
+            state = {**own, **state}
+            logger.info("init_from %s: %d tensors absent from it start at their initialisation (%s)",
+                        ckpt.source_path, len(missing), ", ".join(sorted({k.rsplit(".", 2)[0] for k in missing})))
         try:
             self.model.load_state_dict(state, strict=True)
         except RuntimeError as e:

@@ -10,7 +10,8 @@ from typing import Dict, List
 import pytest
 import torch
 
-from nuplan_pidimt.checkpoint import Checkpoint, CheckpointError, load_checkpoint_with_state, save_checkpoint
+from nuplan_pidimt.checkpoint import Checkpoint, CheckpointError, build_model, load_checkpoint_with_state, \
+    save_checkpoint
 from nuplan_pidimt.model.normalizer import compute_norm_stats
 from nuplan_pidimt.training.cache import cache_samples
 from nuplan_pidimt.training.shards import ConcatShardDataset, ShardDataset, combined_norm_stats
@@ -193,6 +194,34 @@ def test_init_from_a_checkpoint_without_stats_uses_the_caches(caches: Path, tmp_
         tuned = Trainer(_cfg(tmp_path / "tuned", str(caches / "other"), max_steps=1, init_from=str(bare)))
     assert tuned.norm_stats == ShardDataset(caches / "other").manifest["norm_stats"]
     assert any("has no normalisation statistics" in r.getMessage() for r in caplog.records)
+
+
+def test_init_from_adds_the_lead_conditioning_at_zero(caches: Path, tmp_path: Path) -> None:
+    """A checkpoint without the lead module fine-tunes into a model with it: the module starts at zero (the same
+    outputs as the checkpoint's), any other missing or extra tensor is still refused."""
+    from nuplan_pidimt.schema import random_batch
+
+    Trainer(_cfg(tmp_path / "pre", str(caches / "a"), max_steps=1)).fit()
+    pre_path = tmp_path / "pre" / "checkpoints" / "last.pt"
+    pre, _ = load_checkpoint_with_state(pre_path)
+    lead = {**tiny_model_overrides(), "lead_conditioning": True}
+    tuned = Trainer(_cfg(tmp_path / "tuned", str(caches / "a"), max_steps=1, init_from=str(pre_path),
+                         model_overrides=lead))
+    batch = random_batch(TINY_FEATURES, batch_size=2, generator=torch.Generator().manual_seed(0))
+    plain = build_model(pre)
+    with torch.no_grad():
+        tuned.model.eval()
+        torch.testing.assert_close(tuned.model.encode(batch).route, plain.encode(batch).route)
+    assert all(torch.equal(p, torch.zeros_like(p)) for p in tuned.model.encoder.lead.mlp.fc2.parameters())
+    tuned.fit()  # trains and saves with the new module
+    assert any(k.startswith("encoder.lead.") for k in
+               load_checkpoint_with_state(tmp_path / "tuned" / "checkpoints" / "last.pt")[0].state_dict)
+    broken = dict(pre.state_dict)
+    broken.pop(next(k for k in broken if k.startswith("encoder.route_out.")))
+    bad = tmp_path / "bad.pt"
+    save_checkpoint(bad, Checkpoint(model_cfg=pre.model_cfg, state_dict=broken, norm_stats=pre.norm_stats))
+    with pytest.raises(CheckpointError, match="do not fit"):
+        Trainer(_cfg(tmp_path / "bad", str(caches / "a"), max_steps=1, init_from=str(bad), model_overrides=lead))
 
 
 # --- the hydra app ------------------------------------------------------------------------------------------------
