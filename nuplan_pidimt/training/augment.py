@@ -22,6 +22,10 @@ into the logged stop or crawl. These are the states a closed-loop rollout reache
 stop line a little too fast: without them the network only ever sees a stopped ego already where the expert
 stopped, and in closed loop creeps through the last metres.
 
+**Stopped obstacle** (``obstacle_probability > 0``; off by default): a moving ego that step 1 did not perturb
+meets, with that probability, a car standing on its logged path, and its future is re-timed to stop behind it
+(:mod:`nuplan_pidimt.training.obstacle`).
+
 Samples that are not augmented are returned bit-identical. All random draws come from ``generator`` and their
 number does not depend on the data, so a run is reproducible and resumable.
 """
@@ -34,6 +38,7 @@ import torch
 from torch import Tensor
 
 from nuplan_pidimt.config import check_number
+from nuplan_pidimt.training.obstacle import insert_stopped_obstacle
 from nuplan_pidimt.schema import (
     AgentChannel,
     Batch,
@@ -68,6 +73,14 @@ class AugmentConfig:
     approach_probability: float = 0.0
     approach_speed_min_mps: float = 0.5  # [m/s] extra forward speed, uniform in [min, max]
     approach_speed_max_mps: float = 2.5  # [m/s]
+    # counterfactual stopped obstacle (nuplan_pidimt.training.obstacle) for moving egos not perturbed; 0 = off
+    obstacle_probability: float = 0.0
+    obstacle_decel_min_mps2: float = 1.0  # [m/s^2] the re-timed future's braking, uniform in [min, max]
+    obstacle_decel_max_mps2: float = 3.5  # [m/s^2]
+    obstacle_gap_min_m: float = 1.5  # [m] ego front to the car's rear at standstill, uniform in [min, max]
+    obstacle_gap_max_m: float = 3.0  # [m]
+    obstacle_length_m: float = 4.8  # [m]
+    obstacle_width_m: float = 2.0  # [m]
 
     def __post_init__(self) -> None:
         check_number("AugmentConfig", "probability", self.probability, 0, 1)
@@ -78,6 +91,14 @@ class AugmentConfig:
         check_number("AugmentConfig", "approach_speed_max_mps", self.approach_speed_max_mps,
                      self.approach_speed_min_mps)
         check_number("AugmentConfig", "refit_horizon_s", self.refit_horizon_s, 0, low_open=True)
+        check_number("AugmentConfig", "obstacle_probability", self.obstacle_probability, 0, 1)
+        check_number("AugmentConfig", "obstacle_decel_min_mps2", self.obstacle_decel_min_mps2, 0, low_open=True)
+        check_number("AugmentConfig", "obstacle_decel_max_mps2", self.obstacle_decel_max_mps2,
+                     self.obstacle_decel_min_mps2)
+        check_number("AugmentConfig", "obstacle_gap_min_m", self.obstacle_gap_min_m, 0)
+        check_number("AugmentConfig", "obstacle_gap_max_m", self.obstacle_gap_max_m, self.obstacle_gap_min_m)
+        for name in ("obstacle_length_m", "obstacle_width_m"):
+            check_number("AugmentConfig", name, getattr(self, name), 0, low_open=True)
         check_number("AugmentConfig", "future_dt_s", self.future_dt_s, 0, low_open=True)
         if self.frame not in ("ego", "route"):
             raise ValueError(f"AugmentConfig.frame must be 'ego' or 'route', got {self.frame!r}")
@@ -181,15 +202,39 @@ class EgoPerturbation:
             approach = (ua.to(ego.device) < self.cfg.approach_probability) & ~moving & known
             noise = torch.where(approach[:, None], approach_noise.to(ego.device), noise)
             eligible = eligible | approach
+        obstacle = None
+        if self.cfg.obstacle_probability > 0:
+            uo, decel, gap = self.draw_obstacle(b, generator)
+            obstacle = (uo.to(ego.device) < self.cfg.obstacle_probability) & moving & ~eligible & fut_mask.all(dim=-1)
         idx = torch.nonzero(eligible, as_tuple=False).flatten()
-        if idx.numel() == 0:
-            return batch
-        sub = {k: v[idx] for k, v in batch.items()}
-        sub = self._perturb(sub, noise[idx])
-        out = {k: v.clone() for k, v in batch.items()}
-        for k, v in sub.items():
-            out[k][idx] = v
+        out = batch
+        if idx.numel() > 0:
+            sub = {k: v[idx] for k, v in batch.items()}
+            sub = self._perturb(sub, noise[idx])
+            out = {k: v.clone() for k, v in batch.items()}
+            for k, v in sub.items():
+                out[k][idx] = v
+        if obstacle is not None and bool(obstacle.any()):
+            oidx = torch.nonzero(obstacle, as_tuple=False).flatten()
+            sub = {k: v[oidx].clone() for k, v in out.items()}
+            insert_stopped_obstacle(sub, decel[oidx.cpu()], gap[oidx.cpu()], self.cfg.future_dt_s,
+                                    self.cfg.obstacle_length_m, self.cfg.obstacle_width_m)
+            sub = zero_invalid(sub)
+            out = {k: v.clone() for k, v in out.items()} if out is batch else out
+            for k, v in sub.items():
+                out[k][oidx] = v
         return out
+
+    def draw_obstacle(self, batch_size: int, generator: Optional[torch.Generator]) -> Tuple[Tensor, Tensor, Tensor]:
+        """(uniform [B] coin flip, deceleration [B], standstill gap [B]) of the stopped obstacle; three draws per
+        sample whatever the data."""
+        c = self.cfg
+        u = torch.rand(batch_size, generator=generator)
+        decel = c.obstacle_decel_min_mps2 + torch.rand(batch_size, generator=generator) * (
+            c.obstacle_decel_max_mps2 - c.obstacle_decel_min_mps2)
+        gap = c.obstacle_gap_min_m + torch.rand(batch_size, generator=generator) * (
+            c.obstacle_gap_max_m - c.obstacle_gap_min_m)
+        return u, decel, gap
 
     # -------------------------------------------------------------------------------------------------------------
     def _perturb(self, s: Dict[str, Tensor], noise: Tensor) -> Dict[str, Tensor]:
