@@ -96,3 +96,20 @@ def test_switch_in_the_augmentation_is_off_by_default_and_reproducible():
         AugmentConfig(obstacle_decel_min_mps2=3.0, obstacle_decel_max_mps2=2.0)
     with pytest.raises(ValueError, match="obstacle_probability"):
         AugmentConfig(obstacle_probability=float("nan"))
+
+
+def test_training_yaml_lists_every_augmentation_field_at_its_default():
+    """`pidimt train augment.X=...` needs X in the packaged config (hydra's struct mode refuses unknown keys)."""
+    import dataclasses
+    from pathlib import Path
+
+    from omegaconf import OmegaConf
+
+    import nuplan_pidimt
+
+    yaml = Path(nuplan_pidimt.__file__).parent / "config_pkg" / "training" / "pidimt.yaml"
+    block = OmegaConf.to_container(OmegaConf.load(yaml).augment)
+    defaults = {f.name: f.default for f in dataclasses.fields(AugmentConfig) if f.name != "frame"}
+    assert set(block) >= set(defaults) - {"frame"}, sorted(set(defaults) - set(block))
+    for name, value in defaults.items():
+        assert block[name] == value, name

@@ -59,6 +59,14 @@ augment:                        # Diffusion Planner's ego-state perturbation + q
                                 # nuplan_pidimt/training/augment.py)
   approach_speed_min_mps: 0.5   # [m/s] extra forward speed of an approach, uniform in [min, max]
   approach_speed_max_mps: 2.5   # [m/s]
+  obstacle_probability: 0.0     # moving egos meet a car standing on their logged path, future re-timed to stop
+                                # behind it (0 = off; nuplan_pidimt/training/obstacle.py)
+  obstacle_decel_min_mps2: 1.0  # [m/s^2] braking of the re-timed future, uniform in [min, max]
+  obstacle_decel_max_mps2: 3.5  # [m/s^2]
+  obstacle_gap_min_m: 1.5       # [m] ego front to the car's rear at standstill, uniform in [min, max]
+  obstacle_gap_max_m: 3.0       # [m]
+  obstacle_length_m: 4.8        # [m]
+  obstacle_width_m: 2.0         # [m]
 
 ema_decay: 0.999
 epochs: 10
