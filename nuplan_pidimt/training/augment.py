@@ -216,7 +216,7 @@ class EgoPerturbation:
                 out[k][idx] = v
         if obstacle is not None and bool(obstacle.any()):
             oidx = torch.nonzero(obstacle, as_tuple=False).flatten()
-            sub = {k: v[oidx].clone() for k, v in out.items()}
+            sub = {k: v[oidx] for k, v in out.items()}  # indexing copies
             insert_stopped_obstacle(sub, decel[oidx.cpu()], gap[oidx.cpu()], self.cfg.future_dt_s,
                                     self.cfg.obstacle_length_m, self.cfg.obstacle_width_m)
             sub = zero_invalid(sub)

@@ -26,26 +26,11 @@ from typing import Dict
 import torch
 from torch import Tensor
 
+from nuplan_pidimt.geometry.path import interpolate_path, path_arclength
 from nuplan_pidimt.schema import AgentChannel, FutureChannel
 
 REAR_OVERHANG_M = 1.13  # [m] rear bumper to rear axle (nuPlan's ego: 5.18 m long, rear axle 1.13 m from its rear)
 MIN_STOP_DISTANCE_M = 1.0  # [m] shorter stops are left alone
-
-
-def _interp_path(s_path: Tensor, xy: Tensor, heading: Tensor, s_query: Tensor):
-    """Positions [n, 2] and headings [n] at arc lengths ``s_query`` [n] along a path (``s_path`` [P]
-    non-decreasing, ``xy`` [P, 2], ``heading`` [P]); beyond its end, straight on along the last heading."""
-    end = s_path[-1]
-    sq = s_query.clamp(min=0.0)
-    idx = torch.searchsorted(s_path, sq.clamp(max=end), right=True).clamp(1, s_path.shape[0] - 1)
-    s0, s1 = s_path[idx - 1], s_path[idx]
-    w = ((sq.clamp(max=end) - s0) / (s1 - s0).clamp(min=1e-6)).clamp(0.0, 1.0)
-    pos = xy[idx - 1] + w[:, None] * (xy[idx] - xy[idx - 1])
-    dh = torch.atan2(torch.sin(heading[idx] - heading[idx - 1]), torch.cos(heading[idx] - heading[idx - 1]))
-    head = heading[idx - 1] + w * dh
-    beyond = (sq - end).clamp(min=0.0)
-    pos = pos + beyond[:, None] * torch.stack([torch.cos(heading[-1]), torch.sin(heading[-1])]).expand_as(pos)
-    return pos, head
 
 
 def insert_stopped_obstacle(s: Dict[str, Tensor], decel_mps2: Tensor, gap_m: Tensor, future_dt_s: float,
@@ -54,49 +39,47 @@ def insert_stopped_obstacle(s: Dict[str, Tensor], decel_mps2: Tensor, gap_m: Ten
     known future). :param decel_mps2: [S]. :param gap_m: [S]. :returns: [S] bool, True where it was applied."""
     ap, ap_mask = s["agents_past"], s["agents_past_mask"]  # [S, A, V, 11], [S, A, V]
     fut, fut_mask = s["agents_future"], s["agents_future_mask"]  # [S, N, T, 3], [S, N, T]
-    n_samples, t_len = fut.shape[0], fut.shape[2]
+    t_len = fut.shape[2]
     slot = ap.shape[1] - 1
-    applied = torch.zeros(n_samples, dtype=torch.bool)
     if slot < 1:
-        return applied
-    times = torch.arange(1, t_len + 1, dtype=torch.float64) * future_dt_s  # [T]
-    for i in range(n_samples):
-        now = ap[i, 0, -1].to(torch.float64)
-        v0 = float(torch.hypot(now[AgentChannel.VX], now[AgentChannel.VY]))
-        a = float(decel_mps2[i])
-        stop_m = v0 * v0 / (2.0 * a)
-        xy = torch.cat([now[None, AgentChannel.X:AgentChannel.Y + 1], fut[i, 0, :, 0:2].to(torch.float64)])
-        heading = torch.cat([torch.atan2(now[AgentChannel.SIN], now[AgentChannel.COS])[None],
-                             fut[i, 0, :, FutureChannel.HEADING].to(torch.float64)])
-        s_path = torch.cat([torch.zeros(1, dtype=torch.float64),
-                            torch.cumsum((xy[1:] - xy[:-1]).norm(dim=-1), dim=0)])  # [T + 1]
-        if stop_m < MIN_STOP_DISTANCE_M or float(s_path[-1]) < stop_m:
-            continue
-        # 2. re-time the ego along its own path
-        t_stop = v0 / a
-        s_new = torch.where(times < t_stop, v0 * times - 0.5 * a * times * times,
-                            torch.full_like(times, stop_m)).clamp(max=stop_m)
-        pos, head = _interp_path(s_path, xy, heading, s_new)
-        fut[i, 0, :, 0:2] = pos.to(fut.dtype)
-        fut[i, 0, :, FutureChannel.HEADING] = head.to(fut.dtype)
-        # 3. the stopped car: rear g ahead of the ego's front at its stop
-        front_m = float(ap[i, 0, -1, AgentChannel.LENGTH]) - REAR_OVERHANG_M
-        at = torch.tensor([stop_m + front_m + float(gap_m[i]) + 0.5 * length_m], dtype=torch.float64)
-        opos, ohead = _interp_path(s_path, xy, heading, at)
-        row = torch.zeros(ap.shape[-1], dtype=ap.dtype)
-        row[AgentChannel.X], row[AgentChannel.Y] = float(opos[0, 0]), float(opos[0, 1])
-        row[AgentChannel.COS], row[AgentChannel.SIN] = float(torch.cos(ohead[0])), float(torch.sin(ohead[0]))
-        row[AgentChannel.WIDTH], row[AgentChannel.LENGTH] = width_m, length_m
-        row[AgentChannel.VEHICLE] = 1.0
-        ap[i, slot] = row
-        ap_mask[i, slot] = True
-        if slot < fut.shape[1]:  # a decoded neighbour: it stands still
-            fut[i, slot, :, 0] = row[AgentChannel.X]
-            fut[i, slot, :, 1] = row[AgentChannel.Y]
-            fut[i, slot, :, FutureChannel.HEADING] = float(ohead[0])
-            fut_mask[i, slot] = True
-        applied[i] = True
-    return applied
+        return torch.zeros(fut.shape[0], dtype=torch.bool, device=ap.device)
+    f64 = torch.float64
+    now = ap[:, 0, -1].to(f64)  # [S, 11]
+    v0 = torch.hypot(now[:, AgentChannel.VX], now[:, AgentChannel.VY])  # [S]
+    a = decel_mps2.to(device=ap.device, dtype=f64)
+    stop_m = v0 * v0 / (2.0 * a)  # [S]
+    # the ego's path: its current pose, then its logged future
+    head = fut[:, 0, :, FutureChannel.HEADING].to(f64)  # [S, T]
+    xy = torch.cat([now[:, None, AgentChannel.X:AgentChannel.Y + 1], fut[:, 0, :, 0:2].to(f64)], dim=1)
+    cs = torch.cat([now[:, None, AgentChannel.COS:AgentChannel.SIN + 1],
+                    torch.stack([torch.cos(head), torch.sin(head)], dim=-1)], dim=1)  # [S, T + 1, 2]
+    ok = (stop_m >= MIN_STOP_DISTANCE_M) & (path_arclength(xy)[0][:, -1] >= stop_m)  # 1. left alone otherwise
+    # 2. re-time the ego along its own path
+    times = torch.arange(1, t_len + 1, dtype=f64, device=ap.device) * future_dt_s  # [T]
+    brake = v0[:, None] * times - 0.5 * a[:, None] * times * times  # [S, T]
+    s_new = torch.where(times < (v0 / a)[:, None], brake, stop_m[:, None]).clamp(max=stop_m[:, None])
+    pos, hdg = interpolate_path(xy, cs, s_new)  # [S, T, 2] each
+    # 3. the stopped car: rear g ahead of the ego's front at its stop
+    front_m = ap[:, 0, -1, AgentChannel.LENGTH].to(f64) - REAR_OVERHANG_M
+    at = stop_m + front_m + gap_m.to(device=ap.device, dtype=f64) + 0.5 * length_m  # [S]
+    opos, ohdg = (v[:, 0] for v in interpolate_path(xy, cs, at[:, None]))  # [S, 2] each
+    idx = torch.nonzero(ok, as_tuple=False).flatten()
+    if idx.numel() == 0:
+        return ok
+    fut[idx, 0, :, 0:2] = pos[idx].to(fut.dtype)
+    fut[idx, 0, :, FutureChannel.HEADING] = torch.atan2(hdg[idx, :, 1], hdg[idx, :, 0]).to(fut.dtype)
+    row = torch.zeros(idx.numel(), ap.shape[-1], dtype=ap.dtype, device=ap.device)
+    row[:, AgentChannel.X:AgentChannel.Y + 1] = opos[idx].to(ap.dtype)
+    row[:, AgentChannel.COS:AgentChannel.SIN + 1] = ohdg[idx].to(ap.dtype)
+    row[:, AgentChannel.WIDTH], row[:, AgentChannel.LENGTH] = width_m, length_m
+    row[:, AgentChannel.VEHICLE] = 1.0
+    ap[idx, slot] = row[:, None].expand(-1, ap.shape[2], -1)  # every history frame, velocity 0
+    ap_mask[idx, slot] = True
+    if slot < fut.shape[1]:  # a decoded neighbour: it stands still
+        fut[idx, slot, :, 0:2] = row[:, None, AgentChannel.X:AgentChannel.Y + 1]
+        fut[idx, slot, :, FutureChannel.HEADING] = torch.atan2(ohdg[idx, 1], ohdg[idx, 0]).to(fut.dtype)[:, None]
+        fut_mask[idx, slot] = True
+    return ok
 
 
 __all__ = ["insert_stopped_obstacle", "REAR_OVERHANG_M"]

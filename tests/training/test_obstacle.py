@@ -110,6 +110,6 @@ def test_training_yaml_lists_every_augmentation_field_at_its_default():
     yaml = Path(nuplan_pidimt.__file__).parent / "config_pkg" / "training" / "pidimt.yaml"
     block = OmegaConf.to_container(OmegaConf.load(yaml).augment)
     defaults = {f.name: f.default for f in dataclasses.fields(AugmentConfig) if f.name != "frame"}
-    assert set(block) >= set(defaults) - {"frame"}, sorted(set(defaults) - set(block))
+    assert set(block) >= set(defaults), sorted(set(defaults) - set(block))
     for name, value in defaults.items():
         assert block[name] == value, name
