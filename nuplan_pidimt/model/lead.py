@@ -19,7 +19,7 @@ with it starts from the network without it. Plain torch, no devkit types.
 """
 from __future__ import annotations
 
-from typing import Mapping, Sequence
+from typing import Mapping, NamedTuple, Sequence
 
 import torch
 from torch import Tensor, nn
@@ -44,11 +44,19 @@ def _half_extents(cos: Tensor, sin: Tensor, length_m: Tensor, width_m: Tensor):
     return 0.5 * (c * length_m + s * width_m), 0.5 * (s * length_m + c * width_m)
 
 
-def lead_state(batch: Mapping[str, Tensor], lookahead_s: Sequence[float] = LOOKAHEAD_S) -> Tensor:
-    """The lead features [B, 3 H + 1] of a physical batch (:mod:`nuplan_pidimt.schema`; H look-ahead times).
+class CorridorLead(NamedTuple):
+    """The nearest object in the ego's corridor at one look-ahead time, per sample ([B] each)."""
 
-    Neighbours move at their current velocity, static objects stay; the ego stays at its current pose (the gap
-    is the room the ego has, now and as the others move)."""
+    present: Tensor  # bool
+    gap_m: Tensor  # [m] rear axle to the object's near face along x (MAX_GAP_M when none)
+    speed_mps: Tensor  # [m/s] its velocity along x (0 when none)
+    index: Tensor  # long, into [K neighbours, S static objects]: i < K is agents slot i + 1, else static slot i - K
+
+
+def corridor_lead(batch: Mapping[str, Tensor], lookahead_s: float = 0.0) -> CorridorLead:
+    """The nearest neighbour or static object overlapping the ego's corridor ahead (see the module docstring) of a
+    physical batch, neighbours moved ``lookahead_s`` at their current velocity, static objects and the ego
+    staying."""
     agents, agents_mask = batch["agents_past"], batch["agents_past_mask"]  # [B, A, V, 11], [B, A, V]
     ego = agents[:, 0, -1]  # [B, 11]
     nb = agents[:, 1:, -1]  # [B, K, 11]
@@ -63,20 +71,28 @@ def lead_state(batch: Mapping[str, Tensor], lookahead_s: Sequence[float] = LOOKA
         torch.cat([nb[..., AgentChannel.LENGTH], st[..., StaticChannel.LENGTH]], dim=1),
         torch.cat([nb[..., AgentChannel.WIDTH], st[..., StaticChannel.WIDTH]], dim=1))
     valid = torch.cat([agents_mask[:, 1:, -1], st_mask], dim=1)  # [B, K + S]
-    ego_x, ego_y = ego[:, AgentChannel.X, None], ego[:, AgentChannel.Y, None]  # [B, 1]
-    ego_half_width = 0.5 * ego[:, AgentChannel.WIDTH, None]
+    dx = x + vx * lookahead_s - ego[:, AgentChannel.X, None]  # [B, K + S]
+    dy = y + vy * lookahead_s - ego[:, AgentChannel.Y, None]
+    gap = dx - along
+    lead = (valid & (dy.abs() < 0.5 * ego[:, AgentChannel.WIDTH, None] + across + CORRIDOR_MARGIN_M) & (dx > 0)
+            & (gap < MAX_GAP_M))
+    gap = torch.where(lead, gap.clamp(min=0.0), torch.full_like(gap, MAX_GAP_M))
+    best_gap, idx = gap.min(dim=1)  # [B]
+    present = lead.any(dim=1)
+    speed = torch.where(present, vx.gather(1, idx[:, None])[:, 0], torch.zeros_like(best_gap))
+    return CorridorLead(present, best_gap, speed, torch.where(present, idx, torch.zeros_like(idx)))
+
+
+def lead_state(batch: Mapping[str, Tensor], lookahead_s: Sequence[float] = LOOKAHEAD_S) -> Tensor:
+    """The lead features [B, 3 H + 1] of a physical batch (:mod:`nuplan_pidimt.schema`; H look-ahead times).
+
+    Neighbours move at their current velocity, static objects stay; the ego stays at its current pose (the gap
+    is the room the ego has, now and as the others move)."""
     out = []
     for h in lookahead_s:
-        dx = x + vx * h - ego_x  # [B, K + S]
-        dy = y + vy * h - ego_y
-        gap = dx - along
-        lead = valid & (dy.abs() < ego_half_width + across + CORRIDOR_MARGIN_M) & (dx > 0) & (gap < MAX_GAP_M)
-        gap = torch.where(lead, gap.clamp(min=0.0), torch.full_like(gap, MAX_GAP_M))
-        best_gap, idx = gap.min(dim=1)  # [B]
-        present = lead.any(dim=1)
-        speed = torch.where(present, vx.gather(1, idx[:, None])[:, 0], torch.zeros_like(best_gap))
-        out += [present.to(x.dtype), best_gap / GAP_SCALE_M, speed / SPEED_SCALE_MPS]
-    out.append(ego[:, AgentChannel.VX] / SPEED_SCALE_MPS)
+        lead = corridor_lead(batch, h)
+        out += [lead.present.to(lead.gap_m.dtype), lead.gap_m / GAP_SCALE_M, lead.speed_mps / SPEED_SCALE_MPS]
+    out.append(batch["agents_past"][:, 0, -1, AgentChannel.VX] / SPEED_SCALE_MPS)
     return torch.stack(out, dim=1)
 
 

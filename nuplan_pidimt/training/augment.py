@@ -22,9 +22,10 @@ into the logged stop or crawl. These are the states a closed-loop rollout reache
 stop line a little too fast: without them the network only ever sees a stopped ego already where the expert
 stopped, and in closed loop creeps through the last metres.
 
-**Stopped obstacle** (``obstacle_probability > 0``; off by default): a moving ego that step 1 did not perturb
-meets, with that probability, a car standing on its logged path, and its future is re-timed to stop behind it
-(:mod:`nuplan_pidimt.training.obstacle`).
+**Stopped obstacle** (``obstacle_probability > 0``; off by default): an ego at ``obstacle_min_speed_mps`` or more
+that step 1 did not perturb meets, with that probability, a car standing on its logged path, and its future is
+re-timed to stop behind it, the braking ramped up over ``obstacle_brake_ramp_s``; with ``obstacle_logged_lead`` a
+standing logged lead is the obstacle where there is one (:mod:`nuplan_pidimt.training.obstacle`).
 
 Samples that are not augmented are returned bit-identical. All random draws come from ``generator`` and their
 number does not depend on the data, so a run is reproducible and resumable.
@@ -81,6 +82,10 @@ class AugmentConfig:
     obstacle_gap_max_m: float = 3.0  # [m]
     obstacle_length_m: float = 4.8  # [m]
     obstacle_width_m: float = 2.0  # [m]
+    obstacle_brake_ramp_s: float = 0.0  # [s] the braking ramps up over this time (jerk = decel / ramp); 0 = a step
+    obstacle_min_speed_mps: float = 2.0  # [m/s] egos from this speed meet the car (0: stopped egos too, which hold)
+    obstacle_min_stop_m: float = 1.0  # [m] samples whose stop distance is shorter are left alone
+    obstacle_logged_lead: bool = False  # a standing logged lead in the corridor is the obstacle (obstacle.py step 4)
 
     def __post_init__(self) -> None:
         check_number("AugmentConfig", "probability", self.probability, 0, 1)
@@ -97,6 +102,9 @@ class AugmentConfig:
                      self.obstacle_decel_min_mps2)
         check_number("AugmentConfig", "obstacle_gap_min_m", self.obstacle_gap_min_m, 0)
         check_number("AugmentConfig", "obstacle_gap_max_m", self.obstacle_gap_max_m, self.obstacle_gap_min_m)
+        check_number("AugmentConfig", "obstacle_brake_ramp_s", self.obstacle_brake_ramp_s, 0)
+        check_number("AugmentConfig", "obstacle_min_speed_mps", self.obstacle_min_speed_mps, 0)
+        check_number("AugmentConfig", "obstacle_min_stop_m", self.obstacle_min_stop_m, 0)
         for name in ("obstacle_length_m", "obstacle_width_m"):
             check_number("AugmentConfig", name, getattr(self, name), 0, low_open=True)
         check_number("AugmentConfig", "future_dt_s", self.future_dt_s, 0, low_open=True)
@@ -205,7 +213,9 @@ class EgoPerturbation:
         obstacle = None
         if self.cfg.obstacle_probability > 0:
             uo, decel, gap = self.draw_obstacle(b, generator)
-            obstacle = (uo.to(ego.device) < self.cfg.obstacle_probability) & moving & ~eligible & fut_mask.all(dim=-1)
+            fast_enough = ego[:, EgoChannel.VX].abs() >= self.cfg.obstacle_min_speed_mps
+            obstacle = ((uo.to(ego.device) < self.cfg.obstacle_probability) & fast_enough & ~eligible
+                        & fut_mask.all(dim=-1))
         idx = torch.nonzero(eligible, as_tuple=False).flatten()
         out = batch
         if idx.numel() > 0:
@@ -218,7 +228,9 @@ class EgoPerturbation:
             oidx = torch.nonzero(obstacle, as_tuple=False).flatten()
             sub = {k: v[oidx] for k, v in out.items()}  # indexing copies
             insert_stopped_obstacle(sub, decel[oidx.cpu()], gap[oidx.cpu()], self.cfg.future_dt_s,
-                                    self.cfg.obstacle_length_m, self.cfg.obstacle_width_m)
+                                    self.cfg.obstacle_length_m, self.cfg.obstacle_width_m,
+                                    self.cfg.obstacle_brake_ramp_s, self.cfg.obstacle_min_stop_m,
+                                    self.cfg.obstacle_logged_lead, self.cfg.obstacle_decel_max_mps2)
             sub = zero_invalid(sub)
             out = {k: v.clone() for k, v in out.items()} if out is batch else out
             for k, v in sub.items():

@@ -67,6 +67,10 @@ augment:                        # Diffusion Planner's ego-state perturbation + q
   obstacle_gap_max_m: 3.0       # [m]
   obstacle_length_m: 4.8        # [m]
   obstacle_width_m: 2.0         # [m]
+  obstacle_brake_ramp_s: 0.0    # [s] the braking ramps up over this time (jerk = decel / ramp; 0 = a step)
+  obstacle_min_speed_mps: 2.0   # [m/s] egos from this speed meet the car (0: stopped egos too, which hold)
+  obstacle_min_stop_m: 1.0      # [m] samples whose stop distance is shorter are left alone
+  obstacle_logged_lead: false   # a standing logged lead in the corridor is the obstacle (obstacle.py step 4)
 
 ema_decay: 0.999
 epochs: 10
