@@ -18,6 +18,7 @@ SUBCOMMANDS = {
     "plot": ("nuplan_pidimt.viz.plot", "plots of runs: `pidimt plot control RUN_DIR [RUN_DIR ...]`"),
     "splits": ("nuplan_pidimt.splits", "register benchmark scenario filters: `pidimt splits import val14_split.yaml`"),
     "table": ("nuplan_pidimt.nuplan.table1", "run / collect the Table 1 grid (splits x planners x NR, R)"),
+    "probe": ("nuplan_pidimt.probe", "open-loop probes: `pidimt probe stopped-car --checkpoint C --cache DIR`"),
 }
 
 

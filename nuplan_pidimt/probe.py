@@ -1,0 +1,146 @@
+"""Open-loop probes of a trained network: ``pidimt probe stopped-car --checkpoint C --cache DIR``.
+
+**stopped-car**: on cached samples where the ego moves (``|vx| >= --min-speed``), one neighbour slot becomes a car
+standing in the ego's lane (same lateral position as the ego, heading along the frame's x: along the route's
+reference line in the route frame, straight ahead in the ego frame) in every history frame, its rear ``gap`` ahead
+of the ego's front; the network plans as ``planner=pidimt`` runs it alone (EMA weights, the checkpoint's solver
+steps, temperature 0 unless ``--temperature``; no collision constraint, no smoothing). Per
+sample and gap it reports the plan's *overrun*: how far the ego's rear axle gets beyond the point where its front
+would touch the car's rear (negative: it ends short of the car), and, for reference, the travel of the plan
+without the car. A network that follows the ego's own motion rather than the obstacle plans through the car
+(docs/design.md, "A probe of why"). Ego front: its length - ``REAR_OVERHANG_M`` ahead of the rear axle.
+
+The slot taken is the farthest valid neighbour's (the last slot when none is valid), so the nearer traffic
+stays. Plain torch, no devkit types; prints one JSON line per sample and a summary line.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence
+
+import torch
+from torch import Tensor
+
+from nuplan_pidimt.schema import AgentChannel, EgoChannel
+from nuplan_pidimt.training.obstacle import REAR_OVERHANG_M
+
+CAR_LENGTH_M = 4.8
+CAR_WIDTH_M = 2.0
+
+
+def place_standing_car(batch: Mapping[str, Tensor], gap_m: float, length_m: float = CAR_LENGTH_M,
+                       width_m: float = CAR_WIDTH_M) -> Dict[str, Tensor]:
+    """A copy of the batch-1 scene ``batch`` with a car standing ``gap_m`` ahead of the ego's front (module
+    docstring). :returns: the new batch; ``touch_x_m`` in it is the ego rear-axle x at which its front meets the
+    car's rear ([1])."""
+    b = {k: v.clone() for k, v in batch.items()}
+    ap, mask = b["agents_past"], b["agents_past_mask"]  # [1, A, V, 11], [1, A, V]
+    if ap.shape[0] != 1 or ap.shape[1] < 2:
+        raise ValueError(f"place_standing_car needs a batch-1 scene with neighbour slots, got agents_past "
+                         f"{tuple(ap.shape)}")
+    valid = mask[0, 1:, -1].nonzero()
+    slot = int(valid[-1]) + 1 if valid.numel() else ap.shape[1] - 1
+    ego = ap[0, 0, -1]
+    touch_x = ego[AgentChannel.X] + gap_m
+    front_m = ego[AgentChannel.LENGTH] - REAR_OVERHANG_M
+    ap[0, slot] = 0.0
+    ap[0, slot, :, AgentChannel.X] = touch_x + front_m + 0.5 * length_m
+    ap[0, slot, :, AgentChannel.Y] = ego[AgentChannel.Y]
+    ap[0, slot, :, AgentChannel.COS] = 1.0
+    ap[0, slot, :, AgentChannel.LENGTH] = length_m
+    ap[0, slot, :, AgentChannel.WIDTH] = width_m
+    ap[0, slot, :, AgentChannel.VEHICLE] = 1.0
+    mask[0, slot] = True
+    b["touch_x_m"] = touch_x.reshape(1)
+    return b
+
+
+def probe_stopped_car(model: Any, dataset: Any, gaps_m: Sequence[float] = (8.0, 15.0, 25.0), samples: int = 8,
+                      min_speed_mps: float = 4.0, stride: int = 3, seed: int = 0,
+                      temperature: float = 0.0) -> Dict[str, Any]:
+    """Run the stopped-car probe (module docstring) on up to ``samples`` items of ``dataset`` (every ``stride``-th
+    one, ego speed at least ``min_speed_mps``). :returns: ``{"samples": [...], "summary": {...}}``."""
+    from nuplan_pidimt.inference import sample_plans
+
+    if samples < 1 or stride < 1:
+        raise ValueError(f"need samples >= 1 and stride >= 1, got {samples}, {stride}")
+    rows: List[Dict[str, Any]] = []
+    for i in range(0, len(dataset), stride):
+        item = dataset[i]
+        scene = {k: v[None] for k, v in item.items() if not k.startswith("agents_future")}
+        v0 = float(scene["ego_current"][0, EgoChannel.VX])
+        if v0 < min_speed_mps:
+            continue
+        ego_x = float(scene["agents_past"][0, 0, -1, AgentChannel.X])
+
+        def plan_x(b: Mapping[str, Tensor]) -> Tensor:
+            g = torch.Generator().manual_seed(seed)
+            scene_only = {k: v for k, v in b.items() if k != "touch_x_m"}
+            return sample_plans(model, scene_only, temperature=temperature, generator=g).ego[0, :, 0]
+
+        with torch.no_grad():
+            free = plan_x(scene)
+            row: Dict[str, Any] = {"sample": i, "speed_mps": round(v0, 2),
+                                   "travel_without_car_m": round(float(free[-1]) - ego_x, 2)}
+            for gap in gaps_m:
+                b = place_standing_car(scene, float(gap))
+                x = plan_x(b)
+                row[f"overrun_{gap:g}m"] = round(float(x.max() - b["touch_x_m"][0]), 2)
+        rows.append(row)
+        if len(rows) >= samples:
+            break
+    if not rows:
+        raise ValueError(f"no sample of the cache has an ego at {min_speed_mps} m/s or more (every {stride}-th "
+                         f"of {len(dataset)} looked at)")
+    summary: Dict[str, Any] = {"samples": len(rows), "min_speed_mps": min_speed_mps, "temperature": temperature}
+    for gap in gaps_m:
+        over = torch.tensor([r[f"overrun_{gap:g}m"] for r in rows])
+        summary[f"short_of_car_{gap:g}m"] = f"{int((over < 0).sum())}/{len(rows)}"
+        summary[f"median_overrun_{gap:g}m"] = round(float(over.median()), 2)
+    return {"samples": rows, "summary": summary}
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pidimt probe", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="probe", required=True)
+    s = sub.add_parser("stopped-car", help="a car made to stand in the lane: does the plan end short of it?")
+    s.add_argument("--checkpoint", default=None, help="checkpoint file or shipped name (default: the shipped one)")
+    s.add_argument("--cache", required=True, help="a feature cache built with the checkpoint's feature config")
+    s.add_argument("--gaps", type=float, nargs="+", default=[8.0, 15.0, 25.0], help="[m] ego front to the car")
+    s.add_argument("--samples", type=int, default=8)
+    s.add_argument("--stride", type=int, default=3, help="look at every n-th cached sample")
+    s.add_argument("--min-speed", type=float, default=4.0, help="[m/s] egos at least this fast")
+    s.add_argument("--temperature", type=float, default=0.0,
+                   help="initial-noise std multiplier (default 0, as planner=pidimt samples)")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--threads", type=int, default=1)
+    return p
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = _parser().parse_args(argv)
+    from nuplan_pidimt.checkpoint import CheckpointError, build_model, load_checkpoint, resolve_checkpoint_path
+    from nuplan_pidimt.training.shards import ShardDataset, ShardError
+
+    torch.set_num_threads(max(1, args.threads))
+    try:
+        path = resolve_checkpoint_path(args.checkpoint)
+        model = build_model(load_checkpoint(path), path=path)
+        if not Path(args.cache).is_dir():
+            raise ValueError(f"--cache {args.cache}: not a directory")
+        dataset = ShardDataset(args.cache, expect_features=model.cfg.features)
+        out = probe_stopped_car(model, dataset, args.gaps, args.samples, args.min_speed, args.stride, args.seed,
+                                args.temperature)
+    except (CheckpointError, ShardError, FileNotFoundError, ValueError) as e:
+        print(f"pidimt probe: {e}", file=sys.stderr)
+        return 2
+    for row in out["samples"]:
+        print(json.dumps(row))
+    print(json.dumps({"checkpoint": str(path), **out["summary"]}))
+    return 0
+
+
+__all__ = ["place_standing_car", "probe_stopped_car"]
