@@ -126,7 +126,10 @@ def _build_phnn(cfg: ModelConfig) -> Optional[nn.Module]:
         return None
     from nuplan_pidimt.physics.phnn import PortHamiltonianGuidance  # physics imports model config only
 
-    return PortHamiltonianGuidance(cfg.phnn, cfg.features, cfg.d_model)
+    # H = p^2 / 2m has the closed-form gradient (0, p / m): the same numbers as autograd (tests/physics), without
+    # 2 S autograd calls per plan (about 3 ms of a 10-step base call on a 2-core CPU); a learned H needs autograd
+    gradient = "autograd" if cfg.phnn.learned_hamiltonian else "analytic"
+    return PortHamiltonianGuidance(cfg.phnn, cfg.features, cfg.d_model, gradient=gradient)
 
 
 class PiDiMT(nn.Module):

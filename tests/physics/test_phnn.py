@@ -299,3 +299,31 @@ def test_phnn_places_frames_on_the_kinematic_path_when_configured() -> None:
     assert float(proj_out[1, 0]) == pytest.approx(math.sqrt(0.36 - bound ** 2), abs=1e-4)  # 0.6 m along the path
     with pytest.raises(ValueError, match="path_min_turn_radius_m"):
         PHNNConfig(path_min_turn_radius_m=0.0)
+
+
+def test_the_model_guides_with_the_closed_form_gradient_and_the_same_plans_as_autograd() -> None:
+    """PiDiMT builds its PHNN with the closed-form grad H for H = p^2/2m (autograd only for a learned H); the
+    guided plans are those of the autograd path to float rounding, and training gradients reach the same inputs."""
+    import dataclasses
+
+    from nuplan_pidimt.model.pidimt import PiDiMT
+    from nuplan_pidimt.model.testing import tiny_config
+
+    model = PiDiMT(tiny_config())
+    assert model.phnn.gradient == "analytic"
+    learned = PiDiMT(dataclasses.replace(tiny_config(), phnn=dataclasses.replace(tiny_config().phnn,
+                                                                                learned_hamiltonian=True)))
+    assert learned.phnn.gradient == "autograd"
+    plan, batch, pooled = straight_plan(3, 0.7), make_batch(3, [2.0, 6.0, 11.0], accel=0.8), torch.randn(3, D)
+    fast = make_phnn(num_steps=5, gradient="analytic")
+    ref = make_phnn(num_steps=5)
+    with torch.no_grad():
+        a, b = fast(plan, batch, pooled), ref(plan, batch, pooled)
+    torch.testing.assert_close(a.trajectory, b.trajectory, rtol=0.0, atol=1e-5)
+    assert float((a.trajectory - plan).abs().max()) > 1e-3  # the guidance moved the plan
+    p0 = torch.tensor([3.0, 8.0], requires_grad=True)
+    qa, _ = fast.integrate(torch.zeros(2), p0, torch.tensor([1.0, -0.5]))
+    (ga,) = torch.autograd.grad(qa.sum(), p0)
+    qb, _ = ref.integrate(torch.zeros(2), p0, torch.tensor([1.0, -0.5]))
+    (gb,) = torch.autograd.grad(qb.sum(), p0)
+    torch.testing.assert_close(ga, gb, rtol=1e-6, atol=1e-7)
