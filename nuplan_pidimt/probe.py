@@ -1,4 +1,4 @@
-"""Open-loop probes of a trained network: ``pidimt probe stopped-car --checkpoint C --cache DIR``.
+"""Open-loop probes of a trained network: ``pidimt probe stopped-car|standstill --checkpoint C --cache DIR``.
 
 **stopped-car**: on cached samples where the ego moves (``|vx| >= --min-speed``), one neighbour slot becomes a car
 standing in the ego's lane (same lateral position as the ego, heading along the frame's x: along the route's
@@ -11,7 +11,16 @@ without the car. A network that follows the ego's own motion rather than the obs
 (docs/design.md, "A probe of why"). Ego front: its length - ``REAR_OVERHANG_M`` ahead of the rear axle.
 
 The slot taken is the farthest valid neighbour's (the last slot when none is valid), so the nearer traffic
-stays. Plain torch, no devkit types; prints one JSON line per sample and a summary line.
+stays.
+
+**standstill**: cached samples as they are, where the ego stands (below ``--max-speed``, 0.3 m/s) behind a logged
+lead that stands too (the nearest object in the ego's corridor, :func:`nuplan_pidimt.model.lead.corridor_lead`,
+below 0.5 m/s, its near face at most ``--max-gap`` ahead of the rear axle). The logged future may move on
+(the queue did); the probe asks what the plan does *now*: its travel in the first 2 s and in 8 s, and its
+overrun beyond the point where the ego's front meets the lead as it stands. Closed loop, a plan that creeps here
+is replanned every 0.1 s and the creep adds up into the car.
+
+Plain torch, no devkit types; prints one JSON line per sample and a summary line.
 """
 from __future__ import annotations
 
@@ -103,6 +112,52 @@ def probe_stopped_car(model: Any, dataset: Any, gaps_m: Sequence[float] = (8.0, 
     return {"samples": rows, "summary": summary}
 
 
+def probe_standstill(model: Any, dataset: Any, samples: int = 16, max_speed_mps: float = 0.3,
+                     max_gap_m: float = 15.0, stride: int = 1, seed: int = 0,
+                     temperature: float = 0.0) -> Dict[str, Any]:
+    """Run the standstill probe (module docstring) on up to ``samples`` items of ``dataset``.
+
+    :returns: ``{"samples": [...], "summary": {...}}``; travel and overrun along the frame's x [m]."""
+    from nuplan_pidimt.inference import sample_plans
+    from nuplan_pidimt.model.lead import corridor_lead
+
+    if samples < 1 or stride < 1:
+        raise ValueError(f"need samples >= 1 and stride >= 1, got {samples}, {stride}")
+    two_s = int(round(2.0 / model.cfg.features.future_dt_s))
+    rows: List[Dict[str, Any]] = []
+    for i in range(0, len(dataset), stride):
+        item = dataset[i]
+        scene = {k: v[None] for k, v in item.items() if not k.startswith("agents_future")}
+        ego = scene["agents_past"][0, 0, -1]
+        v0 = float(torch.hypot(ego[AgentChannel.VX], ego[AgentChannel.VY]))
+        lead = corridor_lead(scene)
+        gap = float(lead.gap_m[0])
+        if v0 >= max_speed_mps or not bool(lead.present[0]) or abs(float(lead.speed_mps[0])) >= 0.5 \
+                or gap > max_gap_m:
+            continue
+        with torch.no_grad():
+            x = sample_plans(model, scene, temperature=temperature,
+                             generator=torch.Generator().manual_seed(seed)).ego[0, :, 0]
+        ego_x = float(ego[AgentChannel.X])
+        touch_x = ego_x + gap - (float(ego[AgentChannel.LENGTH]) - REAR_OVERHANG_M)
+        rows.append({"sample": i, "speed_mps": round(v0, 2), "lead_gap_m": round(gap, 2),
+                     "travel_2s_m": round(float(x[two_s - 1]) - ego_x, 2),
+                     "travel_8s_m": round(float(x[-1]) - ego_x, 2),
+                     "overrun_m": round(float(x.max()) - touch_x, 2)})
+        if len(rows) >= samples:
+            break
+    if not rows:
+        raise ValueError(f"no sample of the cache has an ego below {max_speed_mps} m/s behind a standing lead "
+                         f"within {max_gap_m} m (every {stride}-th of {len(dataset)} looked at)")
+    travel8 = torch.tensor([r["travel_8s_m"] for r in rows])
+    summary = {"samples": len(rows), "temperature": temperature,
+               "median_travel_2s_m": round(float(torch.tensor([r["travel_2s_m"] for r in rows]).median()), 2),
+               "median_travel_8s_m": round(float(travel8.median()), 2),
+               "holds_within_0.5m": f"{int((travel8 < 0.5).sum())}/{len(rows)}",
+               "reaches_the_lead": f"{sum(r['overrun_m'] >= 0 for r in rows)}/{len(rows)}"}
+    return {"samples": rows, "summary": summary}
+
+
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="pidimt probe", description=__doc__.split("\n\n")[0])
     sub = p.add_subparsers(dest="probe", required=True)
@@ -117,6 +172,17 @@ def _parser() -> argparse.ArgumentParser:
                    help="initial-noise std multiplier (default 0, as planner=pidimt samples)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--threads", type=int, default=1)
+    q = sub.add_parser("standstill", help="a stopped ego behind a standing lead: does the plan hold or creep?")
+    q.add_argument("--checkpoint", default=None, help="checkpoint file or shipped name (default: the shipped one)")
+    q.add_argument("--cache", required=True, help="a feature cache built with the checkpoint's feature config")
+    q.add_argument("--samples", type=int, default=16)
+    q.add_argument("--stride", type=int, default=1, help="look at every n-th cached sample")
+    q.add_argument("--max-speed", type=float, default=0.3, help="[m/s] egos slower than this")
+    q.add_argument("--max-gap", type=float, default=15.0, help="[m] rear axle to the lead's near face")
+    q.add_argument("--temperature", type=float, default=0.0,
+                   help="initial-noise std multiplier (default 0, as planner=pidimt samples)")
+    q.add_argument("--seed", type=int, default=0)
+    q.add_argument("--threads", type=int, default=1)
     return p
 
 
@@ -132,8 +198,12 @@ def main(argv: Optional[List[str]] = None) -> int:
         if not Path(args.cache).is_dir():
             raise ValueError(f"--cache {args.cache}: not a directory")
         dataset = ShardDataset(args.cache, expect_features=model.cfg.features)
-        out = probe_stopped_car(model, dataset, args.gaps, args.samples, args.min_speed, args.stride, args.seed,
-                                args.temperature)
+        if args.probe == "stopped-car":
+            out = probe_stopped_car(model, dataset, args.gaps, args.samples, args.min_speed, args.stride, args.seed,
+                                    args.temperature)
+        else:
+            out = probe_standstill(model, dataset, args.samples, args.max_speed, args.max_gap, args.stride,
+                                   args.seed, args.temperature)
     except (CheckpointError, ShardError, FileNotFoundError, ValueError) as e:
         print(f"pidimt probe: {e}", file=sys.stderr)
         return 2
@@ -143,4 +213,4 @@ def main(argv: Optional[List[str]] = None) -> int:
     return 0
 
 
-__all__ = ["place_standing_car", "probe_stopped_car"]
+__all__ = ["place_standing_car", "probe_standstill", "probe_stopped_car"]

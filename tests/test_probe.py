@@ -76,3 +76,38 @@ def test_cli_prints_a_summary_and_refuses_a_missing_cache(tmp_path: Path, capsys
     assert summary["samples"] == 1 and set(summary) >= {"short_of_car_8m", "short_of_car_15m", "median_overrun_8m"}
     assert main(["stopped-car", "--checkpoint", str(ckpt), "--cache", str(tmp_path / "nothing")]) == 2
     assert "not a directory" in capsys.readouterr().err
+
+
+def _standstill_item(ego_speed_mps: float, lead_x_m: float, lead_speed_mps: float = 0.0):
+    b = random_batch(TINY_FEATURES, 1, generator=torch.Generator().manual_seed(1))
+    ap = b["agents_past"]
+    ap[0, 1:, :, A.Y] = 40.0  # the random neighbours off the corridor
+    b["static_objects"][0, :, 1] = 40.0
+    ap[0, 0, :] = 0.0
+    ap[0, 0, -1, [A.COS, A.VX, A.WIDTH, A.LENGTH, A.VEHICLE]] = torch.tensor([1.0, ego_speed_mps, 2.0, 5.0, 1.0])
+    ap[0, 1, :] = 0.0
+    ap[0, 1, :, [A.X, A.COS, A.VX, A.WIDTH, A.LENGTH, A.VEHICLE]] = torch.tensor(
+        [lead_x_m, 1.0, lead_speed_mps, 2.0, 4.8, 1.0])
+    b["agents_past_mask"][0, :2] = True
+    return {k: v[0] for k, v in b.items()}
+
+
+def test_standstill_probe_takes_stopped_egos_behind_a_standing_lead():
+    from nuplan_pidimt.probe import probe_standstill
+
+    items = [_standstill_item(2.0, 10.0), _standstill_item(0.0, 10.0), _standstill_item(0.0, 10.0, 3.0),
+             _standstill_item(0.0, 40.0), _standstill_item(0.1, 12.0)]
+    model = _model()
+    out = probe_standstill(model, items, samples=5)
+    # moving ego, moving lead and a lead 37.6 m ahead (> 15 m) are skipped
+    assert [r["sample"] for r in out["samples"]] == [1, 4]
+    row = out["samples"][0]
+    assert row["lead_gap_m"] == pytest.approx(10.0 - 2.4, abs=0.01)
+    scene = {k: v[None] for k, v in items[1].items() if not k.startswith("agents_future")}
+    with torch.no_grad():
+        x = sample_plans(model, scene, temperature=0.0).ego[0, :, 0]
+    assert row["travel_8s_m"] == pytest.approx(float(x[-1]), abs=0.01)
+    assert row["overrun_m"] == pytest.approx(float(x.max()) - (7.6 - (5.0 - REAR_OVERHANG_M)), abs=0.01)
+    assert out["summary"]["samples"] == 2
+    with pytest.raises(ValueError, match="behind a standing lead"):
+        probe_standstill(model, items[:1])
