@@ -431,6 +431,11 @@ class ModelConfig(SerialisationMixin):
     # shortcut of imitation planners. Evaluation and the planner always see the full state; PHNN always reads
     # the true history (its a_wavg and initial momentum are physics, not a learned shortcut).
     ego_state_dropout: float = 0.0
+    # False: the scene encoder never sees the ego's kinematic state (its past frames, current velocity and the
+    # ego_current dynamics), in training and in planning, as Diffusion Planner's network (which reads the ego's
+    # current pose only): the plan's speed must come from the scene, not from extrapolating the ego's own motion.
+    # The decoder's current-state frame (the pose) and PHNN's physics (the true history) are unchanged.
+    ego_kinematics: bool = True
     # Add the lead conditioning (nuplan_pidimt.model.lead: the nearest object in the ego's corridor ahead, now
     # and in 1 and 2 s at constant velocity) to the condition y. Off in the paper's presets.
     lead_conditioning: bool = False
@@ -457,6 +462,7 @@ class ModelConfig(SerialisationMixin):
                                                  "(the decoder's only view of the scene)")
         check_number("ModelConfig", "ego_state_dropout", self.ego_state_dropout, 0, 1)
         check_bool("ModelConfig", "lead_conditioning", self.lead_conditioning)
+        check_bool("ModelConfig", "ego_kinematics", self.ego_kinematics)
 
     @property
     def uses_mamba(self) -> bool:

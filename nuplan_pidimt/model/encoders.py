@@ -20,7 +20,8 @@ Ego-state dropout (``ModelConfig.ego_state_dropout``, training only): for a rand
 token is built without the ego's kinematic state: its past frames are masked as unobserved, its current
 velocity channels are set to the normalised neutral value 0 and the ego-dynamics embedding is dropped. The
 current pose (the frame origin), size and type stay. The decoder must then read the plan from the scene, not
-only extrapolate the ego's own motion.
+only extrapolate the ego's own motion. With ``ModelConfig.ego_kinematics = False`` every sample, in training and
+in planning, is built so (Diffusion Planner's network sees the ego's current pose only).
 
 Glossary: B batch, A = 1 + K agents, V past frames, S static objects, L lanes, R route lanes, P lane points,
 d width.
@@ -218,13 +219,19 @@ class SceneEncoder(nn.Module):
                                     for _ in range(cfg.encoder_depth))
         self.fusion_norm = nn.LayerNorm(d)
         self.ego_state_dropout = cfg.ego_state_dropout
+        self.ego_kinematics = cfg.ego_kinematics
 
-    def _drop_ego_state(self, agents: Tensor, frame_mask: Tensor) -> Tuple[Tensor, Tensor, Tensor]:
-        """Ego-state dropout (see the module docstring) on normalised agents [B, A, V, 11] and masks [B, A, V].
+    def _drop_ego_state(self, agents: Tensor, frame_mask: Tensor, every_sample: bool = False
+                        ) -> Tuple[Tensor, Tensor, Tensor]:
+        """Ego-state dropout (see the module docstring) on normalised agents [B, A, V, 11] and masks [B, A, V];
+        ``every_sample``: for all of them (``ModelConfig.ego_kinematics = False``), no random draw.
 
         :returns: agents, frame_mask (copies where changed) and keep [B] (1.0 = ego state kept, 0.0 = dropped).
         """
-        drop = torch.rand(agents.shape[0], device=agents.device) < self.ego_state_dropout  # [B]
+        if every_sample:
+            drop = torch.ones(agents.shape[0], dtype=torch.bool, device=agents.device)  # [B]
+        else:
+            drop = torch.rand(agents.shape[0], device=agents.device) < self.ego_state_dropout  # [B]
         agents, frame_mask = agents.clone(), frame_mask.clone()
         frame_mask[:, 0, :-1] &= ~drop[:, None]  # ego past frames -> unobserved
         vel = agents[:, 0, -1, AgentChannel.VX:AgentChannel.VY + 1]
@@ -242,7 +249,9 @@ class SceneEncoder(nn.Module):
         agents, frame_mask = norm["agents_past"], norm["agents_past_mask"]  # [B, A, V, 11], [B, A, V]
         b, a, v, _ = agents.shape
         keep_ego_state = None
-        if self.training and self.ego_state_dropout > 0:
+        if not self.ego_kinematics:
+            agents, frame_mask, keep_ego_state = self._drop_ego_state(agents, frame_mask, every_sample=True)
+        elif self.training and self.ego_state_dropout > 0:
             agents, frame_mask, keep_ego_state = self._drop_ego_state(agents, frame_mask)
         agent_valid = frame_mask[:, :, -1]  # [B, A] current-state validity
         # 1. agents: Mixer over the observed frames, type embedding of the current frame

@@ -323,6 +323,47 @@ def test_ego_state_dropout_hides_the_ego_state_in_training_only():
     assert 0 < sum(as_dropped) < 16
 
 
+def test_without_ego_kinematics_the_network_plans_the_same_whatever_the_egos_motion():
+    """ego_kinematics = False: in training and in eval the encoder ignores the ego's history, velocity and
+    dynamics (as dropout p = 1 does in training), so the network's plans (before PHNN, which reads the true
+    history) do not change with them; the scene still matters; the paper's default reads them."""
+    import dataclasses
+
+    from nuplan_pidimt.inference import sample_plans
+
+    model = _model(ego_kinematics=False)
+    dropout = PiDiMT(dataclasses.replace(model.cfg, ego_kinematics=True, ego_state_dropout=1.0))
+    dropout.load_state_dict(model.state_dict())
+    batch = _batch(model, b=4, fill=0.9)
+    batch["agents_past_mask"][:, 0, :] = True
+
+    def mutated(mutate):
+        b2 = {k: v.clone() for k, v in batch.items()}
+        mutate(b2)
+        return b2
+
+    def raw(m, b):
+        with torch.no_grad():
+            return sample_plans(m, b, temperature=0.0).raw_trajectories
+
+    moving = mutated(lambda b: (b["agents_past"][:, 0, :, AgentChannel.VX].add_(4.0),
+                                b["ego_current"][:, EgoChannel.VX].add_(4.0),
+                                b["ego_current"][:, EgoChannel.AX].add_(1.5)))
+    model.eval()
+    torch.testing.assert_close(raw(model, moving), raw(model, batch), rtol=0, atol=1e-5)
+    assert float((raw(model, mutated(lambda b: b["agents_past"][:, 1, -1, AgentChannel.X].add_(5.0)))
+                  - raw(model, batch)).abs().max()) > 1e-4
+    for m in (model, dropout):
+        m.train()
+    with torch.no_grad():
+        torch.testing.assert_close(model.encode(batch).memory, dropout.encode(batch).memory, rtol=0, atol=1e-6)
+    full = _model()
+    full.eval()
+    assert float((raw(full, moving) - raw(full, batch)).abs().max()) > 1e-4
+    with pytest.raises(ValueError, match="ego_kinematics"):
+        tiny_config(ego_kinematics="no")
+
+
 def test_ego_state_dropout_is_validated():
     with pytest.raises(ValueError, match="ego_state_dropout"):
         tiny_config(ego_state_dropout=1.5)
