@@ -158,31 +158,29 @@ def probe_standstill(model: Any, dataset: Any, samples: int = 16, max_speed_mps:
     return {"samples": rows, "summary": summary}
 
 
-def _parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="pidimt probe", description=__doc__.split("\n\n")[0])
-    sub = p.add_subparsers(dest="probe", required=True)
-    s = sub.add_parser("stopped-car", help="a car made to stand in the lane: does the plan end short of it?")
+def _probe_parser(sub: Any, name: str, help_: str, samples: int, stride: int) -> argparse.ArgumentParser:
+    """A probe's sub-parser with the options every probe has (checkpoint, cache, sampling, threads)."""
+    s = sub.add_parser(name, help=help_)
     s.add_argument("--checkpoint", default=None, help="checkpoint file or shipped name (default: the shipped one)")
     s.add_argument("--cache", required=True, help="a feature cache built with the checkpoint's feature config")
-    s.add_argument("--gaps", type=float, nargs="+", default=[8.0, 15.0, 25.0], help="[m] ego front to the car")
-    s.add_argument("--samples", type=int, default=8)
-    s.add_argument("--stride", type=int, default=3, help="look at every n-th cached sample")
-    s.add_argument("--min-speed", type=float, default=4.0, help="[m/s] egos at least this fast")
+    s.add_argument("--samples", type=int, default=samples)
+    s.add_argument("--stride", type=int, default=stride, help="look at every n-th cached sample")
     s.add_argument("--temperature", type=float, default=0.0,
                    help="initial-noise std multiplier (default 0, as planner=pidimt samples)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--threads", type=int, default=1)
-    q = sub.add_parser("standstill", help="a stopped ego behind a standing lead: does the plan hold or creep?")
-    q.add_argument("--checkpoint", default=None, help="checkpoint file or shipped name (default: the shipped one)")
-    q.add_argument("--cache", required=True, help="a feature cache built with the checkpoint's feature config")
-    q.add_argument("--samples", type=int, default=16)
-    q.add_argument("--stride", type=int, default=1, help="look at every n-th cached sample")
+    return s
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pidimt probe", description=__doc__.split("\n\n")[0])
+    sub = p.add_subparsers(dest="probe", required=True)
+    s = _probe_parser(sub, "stopped-car", "a car made to stand in the lane: does the plan end short of it?", 8, 3)
+    s.add_argument("--gaps", type=float, nargs="+", default=[8.0, 15.0, 25.0], help="[m] ego front to the car")
+    s.add_argument("--min-speed", type=float, default=4.0, help="[m/s] egos at least this fast")
+    q = _probe_parser(sub, "standstill", "a stopped ego behind a standing lead: does the plan hold or creep?", 16, 1)
     q.add_argument("--max-speed", type=float, default=0.3, help="[m/s] egos slower than this")
     q.add_argument("--max-gap", type=float, default=15.0, help="[m] rear axle to the lead's near face")
-    q.add_argument("--temperature", type=float, default=0.0,
-                   help="initial-noise std multiplier (default 0, as planner=pidimt samples)")
-    q.add_argument("--seed", type=int, default=0)
-    q.add_argument("--threads", type=int, default=1)
     return p
 
 
