@@ -298,15 +298,22 @@ class PiDiMT(nn.Module):
         (needs a C++ compiler; the first calls of each new shape compile, tens of seconds). Same function to float
         rounding (``tests/model/test_fast_path.py``).
         ``enabled=False`` goes back to eager. Extra keyword arguments go to ``torch.compile`` (default
-        ``dynamic=False``).
+        ``dynamic=False`` for the steps, ``dynamic=None`` for the encoder, whose numbers of valid agents and lanes
+        change from scene to scene).
         """
         if not enabled:
             self._compiled_core = None
             self._compiled_encoder = None
             return
-        compile_kwargs.setdefault("dynamic", False)
-        self._compiled_core = torch.compile(self._blocks_inference, **compile_kwargs)
-        self._compiled_encoder = torch.compile(self.encoder, **compile_kwargs)
+        core_kwargs = {"dynamic": False, **compile_kwargs}  # a step's shapes are fixed by the model
+        # the encoder gathers the valid agents and lanes (graph breaks at ``nonzero``): their counts change from
+        # scene to scene, so after the first change those sizes are compiled as dynamic (``dynamic=None``)
+        # instead of one graph per count (with dynamo's recompile limit, then eager)
+        encoder_kwargs = {"dynamic": None, **compile_kwargs}
+        self._compiled_core = torch.compile(self._blocks_inference, **core_kwargs)
+        # the bound method, not the module: a compiled module would register as a submodule (its weights twice
+        # in state_dict)
+        self._compiled_encoder = torch.compile(self.encoder.forward, **encoder_kwargs)
 
     def forward(self, x_t: Tensor, t: Tensor, ctx: SceneContext) -> Tensor:
         """Alias of :meth:`denoise` (``model(x_t, t, ctx)``)."""

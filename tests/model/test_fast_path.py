@@ -178,3 +178,37 @@ def test_compiled_steps_give_the_plans_of_the_eager_fast_path() -> None:
     compiled = _plans(model, batch, True, True, True)
     model.compile_inference(False)
     torch.testing.assert_close(compiled.trajectories, eager.trajectories, rtol=0.0, atol=PLAN_ATOL)
+
+
+def test_compile_inference_leaves_the_state_dict_alone() -> None:
+    # torch.compile is lazy: nothing compiles here; the compiled encoder must not register as a submodule
+    model = PiDiMT(tiny_config("small")).eval()
+    keys = list(model.state_dict())
+    model.compile_inference()
+    assert list(model.state_dict()) == keys
+    model.compile_inference(False)
+    assert list(model.state_dict()) == keys
+
+
+@pytest.mark.skipif(os.environ.get("PIDIMT_TEST_COMPILE") != "1",
+                    reason="torch.compile takes minutes on a loaded 2-core CPU; set PIDIMT_TEST_COMPILE=1 to run")
+def test_compiled_encoder_follows_changing_counts_of_valid_agents() -> None:
+    # in a simulation the number of valid neighbours changes from step to step: the compiled call must keep
+    # giving the eager plans, without compiling once per count into dynamo's recompile limit
+    from torch._dynamo.utils import counters
+
+    torch.manual_seed(0)
+    model = PiDiMT(tiny_config("small")).eval()
+    randomize_zero_init(model, std=0.2)
+    counters.clear()
+    model.compile_inference()
+    for k, valid in enumerate((3, 5, 7, 2, 6)):
+        batch = random_batch(model.cfg.features, 1, generator=torch.Generator().manual_seed(k), with_targets=False)
+        batch["agents_past_mask"][:, valid:] = False
+        compiled = _plans(model, batch, True, False, False)
+        model.compile_inference(False)
+        eager = _plans(model, batch, True, False, False)
+        model.compile_inference()
+        torch.testing.assert_close(compiled.trajectories, eager.trajectories, rtol=0.0, atol=PLAN_ATOL)
+    assert counters["frames"]["total"] == counters["frames"]["ok"], dict(counters["frames"])  # no limit hit
+    model.compile_inference(False)
