@@ -4,6 +4,7 @@ smoothing; and each fast piece against its reference (Mamba, MoE, Mixer encoders
 prepared conditioning)."""
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 from pathlib import Path
@@ -36,6 +37,12 @@ def _model(which: str) -> PiDiMT:
         randomize_zero_init(model, std=0.05)
         return model
     return build_model(load_checkpoint(CHECKPOINTS / f"pidimt_{which}_synth.pt"))
+
+
+# torch.compile tests: opt-in
+needs_compile = pytest.mark.skipif(os.environ.get("PIDIMT_TEST_COMPILE") != "1",
+                                   reason="torch.compile takes minutes on a loaded 2-core CPU; "
+                                          "set PIDIMT_TEST_COMPILE=1 to run")
 
 
 def _plans(model: PiDiMT, batch, fast: bool, constraint: bool, smoothing: bool):
@@ -166,8 +173,7 @@ def test_pruned_pose_pairing_is_the_full_pairing(seed: int) -> None:
     assert bool(torch.isfinite(full_bound).any()) and bool(full_conflict.any())  # the scene has blocks
 
 
-@pytest.mark.skipif(os.environ.get("PIDIMT_TEST_COMPILE") != "1",
-                    reason="torch.compile takes minutes on a loaded 2-core CPU; set PIDIMT_TEST_COMPILE=1 to run")
+@needs_compile
 def test_compiled_steps_give_the_plans_of_the_eager_fast_path() -> None:
     torch.manual_seed(0)
     model = PiDiMT(tiny_config("base")).eval()
@@ -190,8 +196,7 @@ def test_compile_inference_leaves_the_state_dict_alone() -> None:
     assert list(model.state_dict()) == keys
 
 
-@pytest.mark.skipif(os.environ.get("PIDIMT_TEST_COMPILE") != "1",
-                    reason="torch.compile takes minutes on a loaded 2-core CPU; set PIDIMT_TEST_COMPILE=1 to run")
+@needs_compile
 def test_compiled_encoder_follows_changing_counts_of_valid_agents() -> None:
     # in a simulation the number of valid neighbours changes from step to step: the compiled call must keep
     # giving the eager plans, without compiling once per count into dynamo's recompile limit
@@ -200,15 +205,14 @@ def test_compiled_encoder_follows_changing_counts_of_valid_agents() -> None:
     torch.manual_seed(0)
     model = PiDiMT(tiny_config("small")).eval()
     randomize_zero_init(model, std=0.2)
+    eager_model = copy.deepcopy(model)  # the same weights, never compiled
     counters.clear()
     model.compile_inference()
     for k, valid in enumerate((3, 5, 7, 2, 6)):
         batch = random_batch(model.cfg.features, 1, generator=torch.Generator().manual_seed(k), with_targets=False)
         batch["agents_past_mask"][:, valid:] = False
         compiled = _plans(model, batch, True, False, False)
-        model.compile_inference(False)
-        eager = _plans(model, batch, True, False, False)
-        model.compile_inference()
+        eager = _plans(eager_model, batch, True, False, False)
         torch.testing.assert_close(compiled.trajectories, eager.trajectories, rtol=0.0, atol=PLAN_ATOL)
     assert counters["frames"]["total"] == counters["frames"]["ok"], dict(counters["frames"])  # no limit hit
     model.compile_inference(False)
