@@ -72,6 +72,16 @@ def _phnn_stage(model: nn.Module, use_phnn: Optional[bool]) -> Optional[nn.Modul
     return phnn if use_phnn else None
 
 
+def set_phnn_steps(model: nn.Module, steps: Optional[int]) -> None:
+    """Let the model's PHNN refine ``steps`` future frames (None: leave the checkpoint's S); a ValueError when the
+    model has no enabled PHNN or ``steps`` is out of range."""
+    if steps is None:
+        return
+    if _phnn_stage(model, None) is None:
+        raise ValueError(f"phnn_steps={steps} but the model has no enabled PHNN module")
+    model.phnn.set_num_steps(steps)
+
+
 def _initial_latent(cur_n: Tensor, future_steps: int, temperature: float,
                     generator: Optional[torch.Generator]) -> Tensor:
     """[B, N, 1 + T, 4]: the normalised current state ``cur_n`` [B, N, 4], then ``temperature * N(0, I)``."""
@@ -145,4 +155,4 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
                       agent_valid=valid, collision_delay=done.collision_delay)
 
 
-__all__ = ["PlanOutput", "sample_plans"]
+__all__ = ["PlanOutput", "sample_plans", "set_phnn_steps"]

@@ -59,6 +59,7 @@ Glossary: B batch, T future steps, S = num_steps refined steps, V past frames, D
 """
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 from typing import Mapping, Optional, Tuple
 
@@ -213,6 +214,22 @@ class PortHamiltonianGuidance(nn.Module):
             self.hamiltonian_net[-1].register_parameter("bias", None)  # a constant in H changes no gradient
         self.register_buffer("q_mask", torch.ones(self.num_steps))  # paper: "currently all ones"
         self.register_buffer("p_mask", torch.ones(self.num_steps))
+
+    def set_num_steps(self, num_steps: int) -> None:
+        """Refine ``num_steps`` future frames from now on (run time; the trained weights do not depend on S).
+
+        a_est stays the network's estimate (trained as the mean acceleration over the checkpoint's S): a longer
+        segment holds it for longer. Behind a standing lead a stopped ego's a_est is about 0, so the plan stands still
+        for the whole segment, which is what the devkit's LQR tracker reads (its reference speed at a 1 s
+        look-ahead; docs/design.md, "The PHNN segment and the tracker's look-ahead")."""
+        if isinstance(num_steps, bool) or not isinstance(num_steps, numbers.Integral) \
+                or not 1 <= num_steps <= self.feature_cfg.future_steps:
+            raise ValueError(f"PHNN num_steps must be an integer in [1, future_steps="
+                             f"{self.feature_cfg.future_steps}], got {num_steps!r}")
+        device = self.q_mask.device
+        self.num_steps = int(num_steps)
+        self.q_mask = torch.ones(self.num_steps, device=device)
+        self.p_mask = torch.ones(self.num_steps, device=device)
 
     # ------------------------------------------------------------------ 1-2. acceleration estimate
     def a_wavg(self, batch: Mapping[str, Tensor]) -> Tensor:

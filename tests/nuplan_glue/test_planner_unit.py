@@ -162,6 +162,17 @@ def test_model_path_is_deterministic_per_seed(tmp_path, monkeypatch):
         np.testing.assert_allclose(plan, runs[3], atol=1e-4)
     assert len(compiled) == 1 and compiled[0] is p._model
 
+    # phnn_steps: the model's PHNN refines that many frames; more than the features' horizon is refused up front
+    p = PiDiMTPlanner(checkpoint_path=ckpt, device="cpu", solver_steps=2, phnn_steps=7)
+    p.initialize(init)
+    assert p._model.phnn.num_steps == 7 and p._model.phnn.q_mask.shape == (7,)
+    p.compute_trajectory(inp)
+    assert p.fallback_reasons == {}, p.fallback_reasons
+    from nuplan_pidimt.nuplan.planner import check_planner_setup
+
+    with pytest.raises(ValueError, match="num_steps"):
+        check_planner_setup(checkpoint_path=ckpt, device="cpu", phnn_steps=10_000)
+
 
 def test_one_mode_selects_model_and_refinement():
     """mode is the one switch: model (no refinement), model_refine, refine_only; the refinement's own mode follows
@@ -239,6 +250,9 @@ def test_sub_configs_are_typed_at_construction():
     ({"route_search_depth": -5}, "route_search_depth"),
     ({"route_search_depth": 0}, "route_search_depth"),
     ({"use_phnn": "yes"}, "use_phnn"),
+    ({"phnn_steps": 0}, "phnn_steps"),
+    ({"phnn_steps": 2.5}, "phnn_steps"),
+    ({"phnn_steps": 20, "use_phnn": False}, "phnn_steps.*use_phnn"),
     ({"fallback_decel_mps2": float("nan")}, "fallback_decel_mps2"),
     ({"smoothing_window": 2.5}, "smoothing_window"),
     ({"num_threads": float("nan")}, "num_threads"),

@@ -327,3 +327,23 @@ def test_the_model_guides_with_the_closed_form_gradient_and_the_same_plans_as_au
     qb, _ = ref.integrate(torch.zeros(2), p0, torch.tensor([1.0, -0.5]))
     (gb,) = torch.autograd.grad(qb.sum(), p0)
     torch.testing.assert_close(ga, gb, rtol=1e-6, atol=1e-7)
+
+
+def test_set_num_steps_holds_a_standing_ego_for_the_longer_segment() -> None:
+    # a stopped ego (v0 = 0, a_est = 0) under a backbone plan that creeps 0.05 m per frame: with S refined frames the
+    # plan stands still for S frames, then the creep resumes (translate: from the standing pose)
+    plan = straight_plan(1, spacing_m=0.05)
+    batch, pooled, a = make_batch(1, [0.0]), torch.zeros(1, D), torch.tensor([0.0])
+    phnn = make_phnn(num_steps=5, remainder="translate")
+    for s_steps in (5, 9):
+        phnn.set_num_steps(s_steps)
+        assert phnn.q_mask.shape == phnn.p_mask.shape == (s_steps,)
+        with torch.no_grad():
+            traj = phnn(plan, batch, pooled, a_est=a).trajectory[0]
+        assert torch.equal(traj[1:s_steps + 1, 0], torch.zeros(s_steps))
+        rest = FEAT.future_steps - s_steps  # frame s_steps + k sits k creep steps ahead of the standing pose
+        assert torch.allclose(traj[s_steps + 1:, 0], 0.05 * torch.arange(1, rest + 1, dtype=torch.float32),
+                              atol=1e-6)
+    for bad in (0, FEAT.future_steps + 1, 2.0, True):
+        with pytest.raises(ValueError, match="num_steps"):
+            phnn.set_num_steps(bad)

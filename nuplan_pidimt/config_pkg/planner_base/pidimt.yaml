@@ -12,6 +12,7 @@ solver_steps: 10            # DPM-Solver++ steps per plan
 temperature: 0.0            # std multiplier of the initial latent (future frames); 0 = deterministic plans, better
                             # closed loop with the shipped checkpoints (docs/results.md); 0.5 = Diffusion Planner
 use_phnn: null              # PHNN guidance: null -> as the checkpoint's model config (phnn.enabled); true | false
+phnn_steps: null            # future frames the PHNN refines (S); null -> the checkpoint's (docs/design.md)
 seed: 0                     # base seed; simulation step i samples with seed + i (deterministic runs)
 mode: model                 # model: the network's plan | model_refine: the network's plan refined by the PDM-style
                             # rules | refine_only: the rules alone, no network
