@@ -16,9 +16,13 @@ stays.
 **standstill**: cached samples as they are, where the ego stands (below ``--max-speed``, 0.3 m/s) behind a logged
 lead that stands too (the nearest object in the ego's corridor, :func:`nuplan_pidimt.model.lead.corridor_lead`,
 below 0.5 m/s, its near face at most ``--max-gap`` ahead of the rear axle). The logged future may move on
-(the queue did); the probe asks what the plan does *now*: its travel in the first 2 s and in 8 s, and its
+(the queue did); the probe asks what the plan does *now*: its travel in the first 1 s, 2 s and in 8 s, and its
 overrun beyond the point where the ego's front meets the lead as it stands. Closed loop, a plan that creeps here
-is replanned every 0.1 s and the creep adds up into the car.
+is replanned every 0.1 s and the creep adds up into the car. Where nuplan-devkit is installed it also gives the
+speed the devkit's LQR tracker would track (``tracker_reference_mps``: its velocity fit of the plan read at its
+1 s look-ahead, ``lqr_tracker.yaml``'s settings): the crawl is that speed, not the plan's endpoint.
+
+``--phnn-steps S`` lets the PHNN refine S future frames (the planner's ``phnn_steps``) instead of the checkpoint's.
 
 Plain torch, no devkit types; prints one JSON line per sample and a summary line.
 """
@@ -36,6 +40,10 @@ from torch import Tensor
 from nuplan_pidimt.schema import AgentChannel, EgoChannel
 from nuplan_pidimt.training.obstacle import REAR_OVERHANG_M
 
+LQR_DT_S = 0.1  # [s] nuplan-devkit lqr_tracker.yaml: discretization_time
+LQR_HORIZON_STEPS = 10  # tracking_horizon
+LQR_JERK_PENALTY = 1e-4  # jerk_penalty
+LQR_CURVATURE_RATE_PENALTY = 1e-2  # curvature_rate_penalty
 CAR_LENGTH_M = 4.8
 CAR_WIDTH_M = 2.0
 
@@ -112,18 +120,40 @@ def probe_stopped_car(model: Any, dataset: Any, gaps_m: Sequence[float] = (8.0, 
     return {"samples": rows, "summary": summary}
 
 
+def tracker_reference_speed(plan_xyh: Tensor, current_xyh: Tensor, dt_s: float = LQR_DT_S) -> Optional[float]:
+    """The speed [m/s] nuplan-devkit's LQR tracker would track for this plan from now: its least-squares velocity
+    fit of the poses (jerk penalty ``LQR_JERK_PENALTY``) read at ``LQR_HORIZON_STEPS * dt_s`` ahead, the settings of
+    the devkit's ``lqr_tracker.yaml``. None where the devkit is not installed.
+
+    :param plan_xyh: [T, 3] future poses at ``dt_s`` spacing. :param current_xyh: [3] the current pose."""
+    try:
+        from nuplan.planning.simulation.controller.tracker.tracker_utils import \
+            get_velocity_curvature_profiles_with_derivatives_from_poses
+    except ImportError:
+        return None
+    import numpy as np
+
+    poses = torch.cat([current_xyh[None], plan_xyh], 0).double().numpy()
+    velocity, _, _, _ = get_velocity_curvature_profiles_with_derivatives_from_poses(
+        discretization_time=dt_s, poses=poses, jerk_penalty=LQR_JERK_PENALTY,
+        curvature_rate_penalty=LQR_CURVATURE_RATE_PENALTY)
+    return float(np.interp(LQR_HORIZON_STEPS * dt_s, dt_s * np.arange(len(velocity)), velocity))
+
+
 def probe_standstill(model: Any, dataset: Any, samples: int = 16, max_speed_mps: float = 0.3,
                      max_gap_m: float = 15.0, stride: int = 1, seed: int = 0,
                      temperature: float = 0.0) -> Dict[str, Any]:
     """Run the standstill probe (module docstring) on up to ``samples`` items of ``dataset``.
 
-    :returns: ``{"samples": [...], "summary": {...}}``; travel and overrun along the frame's x [m]."""
+    :returns: ``{"samples": [...], "summary": {...}}``; travel and overrun along the frame's x [m]; the tracker's
+        reference speed [m/s] where the devkit is installed."""
     from nuplan_pidimt.inference import sample_plans
     from nuplan_pidimt.model.lead import corridor_lead
 
     if samples < 1 or stride < 1:
         raise ValueError(f"need samples >= 1 and stride >= 1, got {samples}, {stride}")
-    two_s = int(round(2.0 / model.cfg.features.future_dt_s))
+    dt_s = model.cfg.features.future_dt_s
+    one_s, two_s = int(round(1.0 / dt_s)), int(round(2.0 / dt_s))
     rows: List[Dict[str, Any]] = []
     for i in range(0, len(dataset), stride):
         item = dataset[i]
@@ -136,14 +166,22 @@ def probe_standstill(model: Any, dataset: Any, samples: int = 16, max_speed_mps:
                 or gap > max_gap_m:
             continue
         with torch.no_grad():
-            x = sample_plans(model, scene, temperature=temperature,
-                             generator=torch.Generator().manual_seed(seed)).ego[0, :, 0]
+            plan = sample_plans(model, scene, temperature=temperature,
+                                generator=torch.Generator().manual_seed(seed)).ego[0]  # [T, 3]
+        x = plan[:, 0]
         ego_x = float(ego[AgentChannel.X])
         touch_x = ego_x + gap - (float(ego[AgentChannel.LENGTH]) - REAR_OVERHANG_M)
-        rows.append({"sample": i, "speed_mps": round(v0, 2), "lead_gap_m": round(gap, 2),
-                     "travel_2s_m": round(float(x[two_s - 1]) - ego_x, 2),
-                     "travel_8s_m": round(float(x[-1]) - ego_x, 2),
-                     "overrun_m": round(float(x.max()) - touch_x, 2)})
+        row = {"sample": i, "speed_mps": round(v0, 2), "lead_gap_m": round(gap, 2),
+               "travel_1s_m": round(float(x[one_s - 1]) - ego_x, 2),
+               "travel_2s_m": round(float(x[two_s - 1]) - ego_x, 2),
+               "travel_8s_m": round(float(x[-1]) - ego_x, 2),
+               "overrun_m": round(float(x.max()) - touch_x, 2)}
+        current = torch.stack([ego[AgentChannel.X], ego[AgentChannel.Y],
+                               torch.atan2(ego[AgentChannel.SIN], ego[AgentChannel.COS])])
+        reference = tracker_reference_speed(plan, current, dt_s)
+        if reference is not None:
+            row["tracker_reference_mps"] = round(reference, 3)
+        rows.append(row)
         if len(rows) >= samples:
             break
     if not rows:
@@ -151,10 +189,15 @@ def probe_standstill(model: Any, dataset: Any, samples: int = 16, max_speed_mps:
                          f"within {max_gap_m} m (every {stride}-th of {len(dataset)} looked at)")
     travel8 = torch.tensor([r["travel_8s_m"] for r in rows])
     summary = {"samples": len(rows), "temperature": temperature,
+               "median_travel_1s_m": round(float(torch.tensor([r["travel_1s_m"] for r in rows]).median()), 2),
                "median_travel_2s_m": round(float(torch.tensor([r["travel_2s_m"] for r in rows]).median()), 2),
                "median_travel_8s_m": round(float(travel8.median()), 2),
                "holds_within_0.5m": f"{int((travel8 < 0.5).sum())}/{len(rows)}",
                "reaches_the_lead": f"{sum(r['overrun_m'] >= 0 for r in rows)}/{len(rows)}"}
+    if all("tracker_reference_mps" in r for r in rows):
+        ref = torch.tensor([r["tracker_reference_mps"] for r in rows])
+        summary["median_tracker_reference_mps"] = round(float(ref.median()), 3)
+        summary["tracker_reference_above_0.05mps"] = f"{int((ref > 0.05).sum())}/{len(rows)}"
     return {"samples": rows, "summary": summary}
 
 
@@ -169,6 +212,8 @@ def _probe_parser(sub: Any, name: str, help_: str, samples: int, stride: int) ->
                    help="initial-noise std multiplier (default 0, as planner=pidimt samples)")
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--threads", type=int, default=1)
+    s.add_argument("--phnn-steps", type=int, default=None,
+                   help="future frames the PHNN refines (the planner's phnn_steps; default: the checkpoint's)")
     return s
 
 
@@ -187,12 +232,14 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Optional[List[str]] = None) -> int:
     args = _parser().parse_args(argv)
     from nuplan_pidimt.checkpoint import CheckpointError, build_model, load_checkpoint, resolve_checkpoint_path
+    from nuplan_pidimt.inference import set_phnn_steps
     from nuplan_pidimt.training.shards import ShardDataset, ShardError
 
     torch.set_num_threads(max(1, args.threads))
     try:
         path = resolve_checkpoint_path(args.checkpoint)
         model = build_model(load_checkpoint(path), path=path)
+        set_phnn_steps(model, args.phnn_steps)
         if not Path(args.cache).is_dir():
             raise ValueError(f"--cache {args.cache}: not a directory")
         dataset = ShardDataset(args.cache, expect_features=model.cfg.features)
@@ -211,4 +258,4 @@ def main(argv: Optional[List[str]] = None) -> int:
     return 0
 
 
-__all__ = ["place_standing_car", "probe_standstill", "probe_stopped_car"]
+__all__ = ["place_standing_car", "probe_standstill", "probe_stopped_car", "tracker_reference_speed"]

@@ -76,6 +76,9 @@ def test_cli_prints_a_summary_and_refuses_a_missing_cache(tmp_path: Path, capsys
     assert summary["samples"] == 1 and set(summary) >= {"short_of_car_8m", "short_of_car_15m", "median_overrun_8m"}
     assert main(["stopped-car", "--checkpoint", str(ckpt), "--cache", str(tmp_path / "nothing")]) == 2
     assert "not a directory" in capsys.readouterr().err
+    assert main(["stopped-car", "--checkpoint", str(ckpt), "--cache", str(tmp_path / "cache"), "--samples", "1",
+                 "--stride", "1", "--min-speed", "2", "--phnn-steps", "1000"]) == 2
+    assert "num_steps" in capsys.readouterr().err
 
 
 def _standstill_item(ego_speed_mps: float, lead_x_m: float, lead_speed_mps: float = 0.0):
@@ -111,3 +114,20 @@ def test_standstill_probe_takes_stopped_egos_behind_a_standing_lead():
     assert out["summary"]["samples"] == 2
     with pytest.raises(ValueError, match="behind a standing lead"):
         probe_standstill(model, items[:1])
+    assert row["travel_1s_m"] == pytest.approx(float(x[9]), abs=0.01)
+
+
+def test_tracker_reference_speed_reads_the_devkit_lqr_fit_at_its_1s_look_ahead():
+    pytest.importorskip("nuplan.planning.simulation.controller.tracker.tracker_utils")
+    from nuplan_pidimt.probe import tracker_reference_speed
+
+    t = 0.1 * torch.arange(1, 81, dtype=torch.float64)
+    zero = torch.zeros(3)
+    cruise = torch.stack([2.0 * t, torch.zeros_like(t), torch.zeros_like(t)], -1)  # 2 m/s throughout
+    assert tracker_reference_speed(cruise, zero) == pytest.approx(2.0, abs=1e-3)
+    stand = torch.zeros(80, 3)
+    assert tracker_reference_speed(stand, zero) == pytest.approx(0.0, abs=1e-9)
+    # standing for 2 s, then 1 m/s: the fit reads (almost) nothing at 1 s; standing for 1 s only: it reads the start
+    late = torch.stack([(t - 2.0).clamp_min(0.0), torch.zeros_like(t), torch.zeros_like(t)], -1)
+    early = torch.stack([(t - 1.0).clamp_min(0.0), torch.zeros_like(t), torch.zeros_like(t)], -1)
+    assert abs(tracker_reference_speed(late, zero)) < 0.05 < tracker_reference_speed(early, zero) < 1.0
