@@ -72,14 +72,18 @@ def _phnn_stage(model: nn.Module, use_phnn: Optional[bool]) -> Optional[nn.Modul
     return phnn if use_phnn else None
 
 
-def set_phnn_steps(model: nn.Module, steps: Optional[int]) -> None:
-    """Let the model's PHNN refine ``steps`` future frames (None: leave the checkpoint's S); a ValueError when the
-    model has no enabled PHNN or ``steps`` is out of range."""
-    if steps is None:
+def configure_phnn(model: nn.Module, steps: Optional[int] = None, rest_steps: Optional[int] = None,
+                   rest_speed_mps: float = 0.2) -> None:
+    """Run-time settings of the model's PHNN: ``steps`` future frames refined (None: the checkpoint's S) and, from
+    rest (speed below ``rest_speed_mps``), ``rest_steps`` (None: S as well). A ValueError when a setting is given
+    but the model has no enabled PHNN, or a value is out of range."""
+    if steps is None and rest_steps is None:
         return
     if _phnn_stage(model, None) is None:
-        raise ValueError(f"phnn_steps={steps} but the model has no enabled PHNN module")
-    model.phnn.set_num_steps(steps)
+        raise ValueError(f"phnn_steps={steps}, phnn_rest_steps={rest_steps} but the model has no enabled PHNN module")
+    if steps is not None:
+        model.phnn.set_num_steps(steps)
+    model.phnn.set_rest_steps(rest_steps, rest_speed_mps)
 
 
 def _initial_latent(cur_n: Tensor, future_steps: int, temperature: float,
@@ -155,4 +159,4 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
                       agent_valid=valid, collision_delay=done.collision_delay)
 
 
-__all__ = ["PlanOutput", "sample_plans", "set_phnn_steps"]
+__all__ = ["PlanOutput", "sample_plans", "configure_phnn"]

@@ -22,7 +22,8 @@ is replanned every 0.1 s and the creep adds up into the car. Where nuplan-devkit
 speed the devkit's LQR tracker would track (``tracker_reference_mps``: its velocity fit of the plan read at its
 1 s look-ahead, ``lqr_tracker.yaml``'s settings): the crawl is that speed, not the plan's endpoint.
 
-``--phnn-steps S`` lets the PHNN refine S future frames (the planner's ``phnn_steps``) instead of the checkpoint's.
+``--phnn-steps S`` lets the PHNN refine S future frames (the planner's ``phnn_steps``) instead of the checkpoint's;
+``--phnn-rest-steps R`` R frames from rest (``phnn_rest_steps``).
 
 Plain torch, no devkit types; prints one JSON line per sample and a summary line.
 """
@@ -214,6 +215,8 @@ def _probe_parser(sub: Any, name: str, help_: str, samples: int, stride: int) ->
     s.add_argument("--threads", type=int, default=1)
     s.add_argument("--phnn-steps", type=int, default=None,
                    help="future frames the PHNN refines (the planner's phnn_steps; default: the checkpoint's)")
+    s.add_argument("--phnn-rest-steps", type=int, default=None,
+                   help="... from rest, below 0.2 m/s (the planner's phnn_rest_steps; default: as --phnn-steps)")
     return s
 
 
@@ -232,14 +235,14 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: Optional[List[str]] = None) -> int:
     args = _parser().parse_args(argv)
     from nuplan_pidimt.checkpoint import CheckpointError, build_model, load_checkpoint, resolve_checkpoint_path
-    from nuplan_pidimt.inference import set_phnn_steps
+    from nuplan_pidimt.inference import configure_phnn
     from nuplan_pidimt.training.shards import ShardDataset, ShardError
 
     torch.set_num_threads(max(1, args.threads))
     try:
         path = resolve_checkpoint_path(args.checkpoint)
         model = build_model(load_checkpoint(path), path=path)
-        set_phnn_steps(model, args.phnn_steps)
+        configure_phnn(model, args.phnn_steps, args.phnn_rest_steps)
         if not Path(args.cache).is_dir():
             raise ValueError(f"--cache {args.cache}: not a directory")
         dataset = ShardDataset(args.cache, expect_features=model.cfg.features)

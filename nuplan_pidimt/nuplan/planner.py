@@ -126,6 +126,8 @@ class PiDiMTPlannerConfig:
     temperature: float = DEFAULT_TEMPERATURE  # std multiplier of the initial latent (0: deterministic)
     use_phnn: Optional[bool] = None  # None -> on when the checkpoint's model has an enabled PHNN
     phnn_steps: Optional[int] = None  # future frames the PHNN refines (S); None -> the checkpoint's
+    phnn_rest_steps: Optional[int] = None  # ... from rest (speed below phnn_rest_speed_mps); None -> S as well
+    phnn_rest_speed_mps: float = 0.2  # [m/s] "at rest" for phnn_rest_steps (the devkit LQR's stopping_velocity)
     seed: int = 0  # base seed; step i uses seed + i
     mode: PlannerMode = PlannerMode.MODEL  # model | model_refine | refine_only (hydra gives the value's string)
     # the refinement's settings, RefineConfig fields over its defaults (its `mode` follows `mode`); None -> its
@@ -170,8 +172,11 @@ class PiDiMTPlannerConfig:
         check_number(own, "temperature", self.temperature, 0)
         check_bool(own, "use_phnn", self.use_phnn, optional=True)
         check_number(own, "phnn_steps", self.phnn_steps, 1, integer=True, optional=True)
-        if self.phnn_steps is not None and self.use_phnn is False:
-            raise ValueError(f"{own}.phnn_steps={self.phnn_steps} is set but use_phnn is false")
+        check_number(own, "phnn_rest_steps", self.phnn_rest_steps, 1, integer=True, optional=True)
+        check_number(own, "phnn_rest_speed_mps", self.phnn_rest_speed_mps, 0, low_open=True)
+        for name in ("phnn_steps", "phnn_rest_steps"):
+            if getattr(self, name) is not None and self.use_phnn is False:
+                raise ValueError(f"{own}.{name}={getattr(self, name)} is set but use_phnn is false")
         check_bool(own, "debug_record", self.debug_record)
         check_number(own, "seed", self.seed, integer=True)
         check_number(own, "fallback_decel_mps2", self.fallback_decel_mps2, 0, low_open=True)
@@ -309,11 +314,11 @@ def check_planner_setup(**kwargs: Any) -> PiDiMTPlannerConfig:
     cfg = PiDiMTPlannerConfig(**kwargs)
     if cfg.mode.uses_model:
         resolve_device(cfg.device)
-        from nuplan_pidimt.inference import set_phnn_steps
+        from nuplan_pidimt.inference import configure_phnn
 
         model = build_model(load_checkpoint(resolve_checkpoint_path(cfg.checkpoint_path)), use_ema=True,
                             device="cpu")
-        set_phnn_steps(model, cfg.phnn_steps)
+        configure_phnn(model, cfg.phnn_steps, cfg.phnn_rest_steps, cfg.phnn_rest_speed_mps)
     return cfg
 
 
@@ -363,9 +368,10 @@ class PiDiMTPlanner(AbstractPlanner):
             path = resolve_checkpoint_path(self._cfg.checkpoint_path)
             ckpt = load_checkpoint(path)
             self._model = build_model(ckpt, use_ema=True, device=self._device)
-            from nuplan_pidimt.inference import set_phnn_steps
+            from nuplan_pidimt.inference import configure_phnn
 
-            set_phnn_steps(self._model, self._cfg.phnn_steps)
+            configure_phnn(self._model, self._cfg.phnn_steps, self._cfg.phnn_rest_steps,
+                           self._cfg.phnn_rest_speed_mps)
             self._features_cfg = self._model.cfg.features  # type: ignore[union-attr]
             if self._cfg.torch_compile:
                 self._model.compile_inference()  # type: ignore[union-attr, operator]

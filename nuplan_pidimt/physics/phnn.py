@@ -59,6 +59,7 @@ Glossary: B batch, T future steps, S = num_steps refined steps, V past frames, D
 """
 from __future__ import annotations
 
+import math
 import numbers
 from dataclasses import dataclass
 from typing import Mapping, Optional, Tuple
@@ -78,7 +79,7 @@ class PHNNOutput:
     trajectory: Tensor  # [B, 1 + T, 4] refined ego plan (x [m], y [m], cos, sin), frame 0 = current
     a_est: Tensor  # [B] estimated longitudinal acceleration [m/s^2]
     a_wavg: Tensor  # [B] or [B, 2] a_wavg(t - 1) fed to the MLP [m/s^2]
-    q: Tensor  # [B, S + 1] arc length along the plan path [m], q[:, 0] = 0
+    q: Tensor  # [B, S + 1] arc length along the plan path [m], q[:, 0] = 0 (the S-step segment, also from rest)
     p: Tensor  # [B, S + 1] momentum m * speed [kg m/s]
 
 
@@ -214,6 +215,8 @@ class PortHamiltonianGuidance(nn.Module):
             self.hamiltonian_net[-1].register_parameter("bias", None)  # a constant in H changes no gradient
         self.register_buffer("q_mask", torch.ones(self.num_steps))  # paper: "currently all ones"
         self.register_buffer("p_mask", torch.ones(self.num_steps))
+        self.rest_steps: Optional[int] = None  # set_rest_steps: frames refined from rest (None: always S)
+        self.rest_speed_mps = 0.2
 
     def set_num_steps(self, num_steps: int) -> None:
         """Refine ``num_steps`` future frames from now on (run time; the trained weights do not depend on S).
@@ -230,6 +233,24 @@ class PortHamiltonianGuidance(nn.Module):
         self.num_steps = int(num_steps)
         self.q_mask = torch.ones(self.num_steps, device=device)
         self.p_mask = torch.ones(self.num_steps, device=device)
+
+    def set_rest_steps(self, rest_steps: Optional[int], rest_speed_mps: float = 0.2) -> None:
+        """From rest, refine ``rest_steps`` future frames instead of S (None: always S).
+
+        "At rest" is a current longitudinal speed below ``rest_speed_mps`` (default 0.2 m/s, the devkit LQR
+        tracker's ``stopping_velocity``: below it the tracker drives the speed to the plan's fitted speed 1 s
+        ahead). A moving ego's plan is unchanged; a resting ego's plan moves within ``rest_steps`` frames only as
+        a_est moves it, so the backbone's frames after S (which behind a standing lead creep) are not what the
+        tracker reads (docs/design.md, "The PHNN segment and the tracker's look-ahead")."""
+        if rest_steps is not None and (isinstance(rest_steps, bool) or not isinstance(rest_steps, numbers.Integral)
+                                       or not 1 <= rest_steps <= self.feature_cfg.future_steps):
+            raise ValueError(f"PHNN rest_steps must be null or an integer in [1, future_steps="
+                             f"{self.feature_cfg.future_steps}], got {rest_steps!r}")
+        if isinstance(rest_speed_mps, bool) or not isinstance(rest_speed_mps, numbers.Real) \
+                or not math.isfinite(rest_speed_mps) or rest_speed_mps <= 0:
+            raise ValueError(f"PHNN rest_speed_mps must be a finite number > 0, got {rest_speed_mps!r}")
+        self.rest_steps = None if rest_steps is None else int(rest_steps)
+        self.rest_speed_mps = float(rest_speed_mps)
 
     # ------------------------------------------------------------------ 1-2. acceleration estimate
     def a_wavg(self, batch: Mapping[str, Tensor]) -> Tensor:
@@ -277,8 +298,9 @@ class PortHamiltonianGuidance(nn.Module):
 
         :param q0: [B] initial arc length [m]. :param p0: [B] initial momentum [kg m/s].
         :param q_nc: [B] or [B, S] non-conservative generalised force [N].
-        :param q_mask, p_mask: [S] or [B, S] multipliers of the increments (default: the all-ones buffers).
-        :returns: (q [B, S + 1], p [B, S + 1]).
+        :param q_mask, p_mask: [S'] or [B, S'] multipliers of the increments (default: the all-ones buffers, S' = S);
+            their length is the number of updates S'.
+        :returns: (q [B, S' + 1], p [B, S' + 1]).
         """
         if torch.is_inference_mode_enabled() and self.gradient == "autograd":
             # autograd cannot record inference tensors: leave inference mode locally and copy the inputs
@@ -290,9 +312,13 @@ class PortHamiltonianGuidance(nn.Module):
 
     def _integrate(self, q0: Tensor, p0: Tensor, q_nc: Tensor, q_mask: Optional[Tensor], p_mask: Optional[Tensor],
                    from_inference: bool = False) -> Tuple[Tensor, Tensor]:
-        s_steps, dt = self.num_steps, self.dt_s
+        dt = self.dt_s
         qm = self.q_mask if q_mask is None else q_mask
         pm = self.p_mask if p_mask is None else p_mask
+        s_steps = qm.shape[-1]  # the masks give the number of updates (S unless given)
+        if pm.shape[-1] != s_steps:
+            raise ValueError(f"q_mask and p_mask must have the same number of steps, got {qm.shape[-1]}, "
+                             f"{pm.shape[-1]}")
         if from_inference:
             qm, pm = qm.clone(), pm.clone()
         qm = qm.expand(q0.shape[0], s_steps) if qm.dim() == 1 else qm
@@ -326,7 +352,7 @@ class PortHamiltonianGuidance(nn.Module):
             q_S - c_S (``shift``), translated by the position offset at S (``translate``) or unchanged
             (``keep``); frame 0 unchanged.
         """
-        s_steps = self.num_steps
+        s_steps = q.shape[1] - 1  # S, or the rest segment's length
         xy, cs = plan[..., 0:2], plan[..., 2:4]
         radius = self.cfg.path_min_turn_radius_m
         path = xy if radius is None else kinematic_path(xy, radius)  # where the refined frames are placed
@@ -370,7 +396,15 @@ class PortHamiltonianGuidance(nn.Module):
         q0 = torch.zeros_like(v0)  # arc length of the current position
         p0 = self.mass_kg * v0  # p = m v
         q, p = self.integrate(q0, p0, self.mass_kg * est)  # Q_nc = m a_est (F = m a)
-        return PHNNOutput(trajectory=self.reinject(plan, q.to(plan.dtype)), a_est=est, a_wavg=a_w, q=q, p=p)
+        trajectory = self.reinject(plan, q.to(plan.dtype))
+        if self.rest_steps is not None:  # from rest: the longer segment (set_rest_steps)
+            at_rest = v0.abs() < self.rest_speed_mps  # [B]
+            if bool(at_rest.any()):
+                ones = torch.ones(self.rest_steps, device=q0.device, dtype=self.q_mask.dtype)
+                q_rest, _ = self.integrate(q0, p0, self.mass_kg * est, ones, ones)
+                rested = self.reinject(plan, q_rest.to(plan.dtype))
+                trajectory = torch.where(at_rest[:, None, None], rested, trajectory)
+        return PHNNOutput(trajectory=trajectory, a_est=est, a_wavg=a_w, q=q, p=p)
 
     def extra_repr(self) -> str:
         return (f"S={self.num_steps}, dt={self.dt_s}s, m={self.mass_kg}, window={self.window_frames} frames, "

@@ -163,9 +163,11 @@ def test_model_path_is_deterministic_per_seed(tmp_path, monkeypatch):
     assert len(compiled) == 1 and compiled[0] is p._model
 
     # phnn_steps: the model's PHNN refines that many frames; more than the features' horizon is refused up front
-    p = PiDiMTPlanner(checkpoint_path=ckpt, device="cpu", solver_steps=2, phnn_steps=7)
+    p = PiDiMTPlanner(checkpoint_path=ckpt, device="cpu", solver_steps=2, phnn_steps=7, phnn_rest_steps=12,
+                      phnn_rest_speed_mps=0.3)
     p.initialize(init)
     assert p._model.phnn.num_steps == 7 and p._model.phnn.q_mask.shape == (7,)
+    assert p._model.phnn.rest_steps == 12 and p._model.phnn.rest_speed_mps == 0.3
     p.compute_trajectory(inp)
     assert p.fallback_reasons == {}, p.fallback_reasons
     from nuplan_pidimt.nuplan.planner import check_planner_setup
@@ -253,6 +255,10 @@ def test_sub_configs_are_typed_at_construction():
     ({"phnn_steps": 0}, "phnn_steps"),
     ({"phnn_steps": 2.5}, "phnn_steps"),
     ({"phnn_steps": 20, "use_phnn": False}, "phnn_steps.*use_phnn"),
+    ({"phnn_rest_steps": 0}, "phnn_rest_steps"),
+    ({"phnn_rest_speed_mps": float("nan")}, "phnn_rest_speed_mps"),
+    ({"phnn_rest_speed_mps": 0.0}, "phnn_rest_speed_mps"),
+    ({"phnn_rest_steps": 20, "use_phnn": False}, "phnn_rest_steps.*use_phnn"),
     ({"fallback_decel_mps2": float("nan")}, "fallback_decel_mps2"),
     ({"smoothing_window": 2.5}, "smoothing_window"),
     ({"num_threads": float("nan")}, "num_threads"),

@@ -347,3 +347,28 @@ def test_set_num_steps_holds_a_standing_ego_for_the_longer_segment() -> None:
     for bad in (0, FEAT.future_steps + 1, 2.0, True):
         with pytest.raises(ValueError, match="num_steps"):
             phnn.set_num_steps(bad)
+
+
+def test_rest_steps_lengthen_the_segment_only_for_an_ego_at_rest() -> None:
+    # two egos under the same creeping plan (0.05 m per frame): one at rest (0.1 m/s < 0.2), one at 3 m/s
+    plan = straight_plan(2, spacing_m=0.05)
+    batch, pooled, a = make_batch(2, [0.1, 3.0]), torch.zeros(2, D), torch.tensor([0.0])
+    phnn = make_phnn(num_steps=5, remainder="translate")
+    with torch.no_grad():
+        before = phnn(plan, batch, pooled, a_est=a).trajectory
+        phnn.set_rest_steps(9, rest_speed_mps=0.2)
+        after = phnn(plan, batch, pooled, a_est=a)
+    assert torch.equal(after.trajectory[1], before[1])  # moving: the S = 5 segment as before
+    assert after.q.shape == (2, 6)  # q / p stay the S-step segment's
+    # at rest, 0.1 m/s for 9 frames (x = 0.01 k), then the plan's 0.05 m per frame from there
+    x = after.trajectory[0, 1:, 0]
+    assert torch.allclose(x[:9], 0.01 * torch.arange(1, 10, dtype=torch.float32), atol=1e-6)
+    assert torch.allclose(x[9:], 0.09 + 0.05 * torch.arange(1, FEAT.future_steps - 8, dtype=torch.float32),
+                          atol=1e-6)
+    for bad in ({"rest_steps": 0}, {"rest_steps": FEAT.future_steps + 1}, {"rest_steps": 3, "rest_speed_mps": 0.0},
+                {"rest_steps": 3, "rest_speed_mps": float("nan")}):
+        with pytest.raises(ValueError, match="rest_s"):
+            phnn.set_rest_steps(**bad)
+    phnn.set_rest_steps(None)
+    with torch.no_grad():
+        assert torch.equal(phnn(plan, batch, pooled, a_est=a).trajectory, before)

@@ -13,6 +13,8 @@ temperature: 0.0            # std multiplier of the initial latent (future frame
                             # closed loop with the shipped checkpoints (docs/results.md); 0.5 = Diffusion Planner
 use_phnn: null              # PHNN guidance: null -> as the checkpoint's model config (phnn.enabled); true | false
 phnn_steps: null            # future frames the PHNN refines (S); null -> the checkpoint's (docs/design.md)
+phnn_rest_steps: null       # ... from rest (speed below phnn_rest_speed_mps); null -> as phnn_steps
+phnn_rest_speed_mps: 0.2    # [m/s] "at rest" for phnn_rest_steps (the devkit LQR tracker's stopping_velocity)
 seed: 0                     # base seed; simulation step i samples with seed + i (deterministic runs)
 mode: model                 # model: the network's plan | model_refine: the network's plan refined by the PDM-style
                             # rules | refine_only: the rules alone, no network
