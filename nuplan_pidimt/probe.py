@@ -217,6 +217,8 @@ def _probe_parser(sub: Any, name: str, help_: str, samples: int, stride: int) ->
                    help="future frames the PHNN refines (the planner's phnn_steps; default: the checkpoint's)")
     s.add_argument("--phnn-rest-steps", type=int, default=None,
                    help="... from rest, below 0.2 m/s (the planner's phnn_rest_steps; default: as --phnn-steps)")
+    s.add_argument("--phnn-rest-max-travel", type=float, default=None,
+                   help="[m] ... only where the plan stays this near (the planner's phnn_rest_max_travel_m)")
     return s
 
 
@@ -242,7 +244,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     try:
         path = resolve_checkpoint_path(args.checkpoint)
         model = build_model(load_checkpoint(path), path=path)
-        configure_phnn(model, args.phnn_steps, args.phnn_rest_steps)
+        configure_phnn(model, args.phnn_steps, args.phnn_rest_steps, rest_max_travel_m=args.phnn_rest_max_travel)
         if not Path(args.cache).is_dir():
             raise ValueError(f"--cache {args.cache}: not a directory")
         dataset = ShardDataset(args.cache, expect_features=model.cfg.features)

@@ -128,6 +128,7 @@ class PiDiMTPlannerConfig:
     phnn_steps: Optional[int] = None  # future frames the PHNN refines (S); None -> the checkpoint's
     phnn_rest_steps: Optional[int] = None  # ... from rest (speed below phnn_rest_speed_mps); None -> S as well
     phnn_rest_speed_mps: float = 0.2  # [m/s] "at rest" for phnn_rest_steps (the devkit LQR's stopping_velocity)
+    phnn_rest_max_travel_m: Optional[float] = None  # [m] ... and only if the plan stays this near (None: any plan)
     seed: int = 0  # base seed; step i uses seed + i
     mode: PlannerMode = PlannerMode.MODEL  # model | model_refine | refine_only (hydra gives the value's string)
     # the refinement's settings, RefineConfig fields over its defaults (its `mode` follows `mode`); None -> its
@@ -174,6 +175,7 @@ class PiDiMTPlannerConfig:
         check_number(own, "phnn_steps", self.phnn_steps, 1, integer=True, optional=True)
         check_number(own, "phnn_rest_steps", self.phnn_rest_steps, 1, integer=True, optional=True)
         check_number(own, "phnn_rest_speed_mps", self.phnn_rest_speed_mps, 0, low_open=True)
+        check_number(own, "phnn_rest_max_travel_m", self.phnn_rest_max_travel_m, 0, low_open=True, optional=True)
         for name in ("phnn_steps", "phnn_rest_steps"):
             if getattr(self, name) is not None and self.use_phnn is False:
                 raise ValueError(f"{own}.{name}={getattr(self, name)} is set but use_phnn is false")
@@ -318,7 +320,8 @@ def check_planner_setup(**kwargs: Any) -> PiDiMTPlannerConfig:
 
         model = build_model(load_checkpoint(resolve_checkpoint_path(cfg.checkpoint_path)), use_ema=True,
                             device="cpu")
-        configure_phnn(model, cfg.phnn_steps, cfg.phnn_rest_steps, cfg.phnn_rest_speed_mps)
+        configure_phnn(model, cfg.phnn_steps, cfg.phnn_rest_steps, cfg.phnn_rest_speed_mps,
+                       cfg.phnn_rest_max_travel_m)
     return cfg
 
 
@@ -371,7 +374,7 @@ class PiDiMTPlanner(AbstractPlanner):
             from nuplan_pidimt.inference import configure_phnn
 
             configure_phnn(self._model, self._cfg.phnn_steps, self._cfg.phnn_rest_steps,
-                           self._cfg.phnn_rest_speed_mps)
+                           self._cfg.phnn_rest_speed_mps, self._cfg.phnn_rest_max_travel_m)
             self._features_cfg = self._model.cfg.features  # type: ignore[union-attr]
             if self._cfg.torch_compile:
                 self._model.compile_inference()  # type: ignore[union-attr, operator]

@@ -217,6 +217,7 @@ class PortHamiltonianGuidance(nn.Module):
         self.register_buffer("p_mask", torch.ones(self.num_steps))
         self.rest_steps: Optional[int] = None  # set_rest_steps: frames refined from rest (None: always S)
         self.rest_speed_mps = 0.2
+        self.rest_max_travel_m: Optional[float] = None
 
     def set_num_steps(self, num_steps: int) -> None:
         """Refine ``num_steps`` future frames from now on (run time; the trained weights do not depend on S).
@@ -234,14 +235,21 @@ class PortHamiltonianGuidance(nn.Module):
         self.q_mask = torch.ones(self.num_steps, device=device)
         self.p_mask = torch.ones(self.num_steps, device=device)
 
-    def set_rest_steps(self, rest_steps: Optional[int], rest_speed_mps: float = 0.2) -> None:
+    def set_rest_steps(self, rest_steps: Optional[int], rest_speed_mps: float = 0.2,
+                       rest_max_travel_m: Optional[float] = None) -> None:
         """From rest, refine ``rest_steps`` future frames instead of S (None: always S).
 
         "At rest" is a current longitudinal speed below ``rest_speed_mps`` (default 0.2 m/s, the devkit LQR
         tracker's ``stopping_velocity``: below it the tracker drives the speed to the plan's fitted speed 1 s
         ahead). A moving ego's plan is unchanged; a resting ego's plan moves within ``rest_steps`` frames only as
         a_est moves it, so the backbone's frames after S (which behind a standing lead creep) are not what the
-        tracker reads (docs/design.md, "The PHNN segment and the tracker's look-ahead")."""
+        tracker reads (docs/design.md, "The PHNN segment and the tracker's look-ahead"). With
+        ``rest_max_travel_m`` only a resting ego whose backbone plan stays within that distance of it (no frame
+        farther) gets the longer segment: a plan that drives off is a start, and keeps S."""
+        if rest_max_travel_m is not None and (isinstance(rest_max_travel_m, bool)
+                                              or not isinstance(rest_max_travel_m, numbers.Real)
+                                              or not math.isfinite(rest_max_travel_m) or rest_max_travel_m <= 0):
+            raise ValueError(f"PHNN rest_max_travel_m must be null or a finite number > 0, got {rest_max_travel_m!r}")
         if rest_steps is not None and (isinstance(rest_steps, bool) or not isinstance(rest_steps, numbers.Integral)
                                        or not 1 <= rest_steps <= self.feature_cfg.future_steps):
             raise ValueError(f"PHNN rest_steps must be null or an integer in [1, future_steps="
@@ -251,6 +259,7 @@ class PortHamiltonianGuidance(nn.Module):
             raise ValueError(f"PHNN rest_speed_mps must be a finite number > 0, got {rest_speed_mps!r}")
         self.rest_steps = None if rest_steps is None else int(rest_steps)
         self.rest_speed_mps = float(rest_speed_mps)
+        self.rest_max_travel_m = None if rest_max_travel_m is None else float(rest_max_travel_m)
 
     # ------------------------------------------------------------------ 1-2. acceleration estimate
     def a_wavg(self, batch: Mapping[str, Tensor]) -> Tensor:
@@ -399,6 +408,9 @@ class PortHamiltonianGuidance(nn.Module):
         trajectory = self.reinject(plan, q.to(plan.dtype))
         if self.rest_steps is not None:  # from rest: the longer segment (set_rest_steps)
             at_rest = v0.abs() < self.rest_speed_mps  # [B]
+            if self.rest_max_travel_m is not None:  # ... and a plan that stays near (a plan that drives off starts)
+                travel = (plan[:, 1:, 0:2] - plan[:, :1, 0:2]).norm(dim=-1).amax(dim=1)  # [B]
+                at_rest = at_rest & (travel < self.rest_max_travel_m)
             if bool(at_rest.any()):
                 ones = torch.ones(self.rest_steps, device=q0.device, dtype=self.q_mask.dtype)
                 q_rest, _ = self.integrate(q0, p0, self.mass_kg * est, ones, ones)

@@ -372,3 +372,18 @@ def test_rest_steps_lengthen_the_segment_only_for_an_ego_at_rest() -> None:
     phnn.set_rest_steps(None)
     with torch.no_grad():
         assert torch.equal(phnn(plan, batch, pooled, a_est=a).trajectory, before)
+
+
+def test_rest_max_travel_keeps_s_for_a_resting_ego_whose_plan_drives_off() -> None:
+    # both egos at rest; plan 0 creeps 0.05 m per frame (0.6 m in all), plan 1 drives off at 1 m per frame (12 m)
+    plan = torch.cat([straight_plan(1, spacing_m=0.05), straight_plan(1, spacing_m=1.0)])
+    batch, pooled, a = make_batch(2, [0.0, 0.0]), torch.zeros(2, D), torch.tensor([0.0])
+    phnn = make_phnn(num_steps=5, remainder="translate")
+    with torch.no_grad():
+        before = phnn(plan, batch, pooled, a_est=a).trajectory
+        phnn.set_rest_steps(9, rest_max_travel_m=5.0)
+        after = phnn(plan, batch, pooled, a_est=a).trajectory
+    assert torch.equal(after[1], before[1])  # travels 12 m >= 5 m: a start, S = 5 as before
+    assert torch.equal(after[0, 1:10, 0], torch.zeros(9))  # creeps 0.6 m < 5 m: held for 9 frames
+    with pytest.raises(ValueError, match="rest_max_travel_m"):
+        phnn.set_rest_steps(9, rest_max_travel_m=-1.0)
