@@ -72,6 +72,12 @@ def _phnn_stage(model: nn.Module, use_phnn: Optional[bool]) -> Optional[nn.Modul
     return phnn if use_phnn else None
 
 
+def phnn_guides(model: nn.Module, use_phnn: Optional[bool] = None) -> bool:
+    """Whether :func:`sample_plans` with this ``use_phnn`` applies the model's PHNN (a ValueError for
+    ``use_phnn=True`` without an enabled PHNN, as there)."""
+    return _phnn_stage(model, use_phnn) is not None
+
+
 def configure_phnn(model: nn.Module, steps: Optional[int] = None, rest_steps: Optional[int] = None,
                    rest_speed_mps: float = 0.2, rest_max_travel_m: Optional[float] = None) -> None:
     """Run-time settings of the model's PHNN: ``steps`` future frames refined (None: the checkpoint's S) and, from
@@ -160,4 +166,4 @@ def sample_plans(model: nn.Module, batch: Mapping[str, Tensor], steps: Optional[
                       agent_valid=valid, collision_delay=done.collision_delay)
 
 
-__all__ = ["PlanOutput", "sample_plans", "configure_phnn"]
+__all__ = ["PlanOutput", "sample_plans", "configure_phnn", "phnn_guides"]

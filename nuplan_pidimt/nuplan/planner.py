@@ -176,9 +176,6 @@ class PiDiMTPlannerConfig:
         check_number(own, "phnn_rest_steps", self.phnn_rest_steps, 1, integer=True, optional=True)
         check_number(own, "phnn_rest_speed_mps", self.phnn_rest_speed_mps, 0, low_open=True)
         check_number(own, "phnn_rest_max_travel_m", self.phnn_rest_max_travel_m, 0, low_open=True, optional=True)
-        for name in ("phnn_steps", "phnn_rest_steps"):
-            if getattr(self, name) is not None and self.use_phnn is False:
-                raise ValueError(f"{own}.{name}={getattr(self, name)} is set but use_phnn is false")
         check_bool(own, "debug_record", self.debug_record)
         check_number(own, "seed", self.seed, integer=True)
         check_number(own, "fallback_decel_mps2", self.fallback_decel_mps2, 0, low_open=True)
@@ -316,13 +313,24 @@ def check_planner_setup(**kwargs: Any) -> PiDiMTPlannerConfig:
     cfg = PiDiMTPlannerConfig(**kwargs)
     if cfg.mode.uses_model:
         resolve_device(cfg.device)
-        from nuplan_pidimt.inference import configure_phnn
-
         model = build_model(load_checkpoint(resolve_checkpoint_path(cfg.checkpoint_path)), use_ema=True,
                             device="cpu")
-        configure_phnn(model, cfg.phnn_steps, cfg.phnn_rest_steps, cfg.phnn_rest_speed_mps,
-                       cfg.phnn_rest_max_travel_m)
+        _configure_phnn(model, cfg)
     return cfg
+
+
+def _configure_phnn(model: torch.nn.Module, cfg: PiDiMTPlannerConfig) -> None:
+    """The PHNN settings (``phnn_steps``, ``phnn_rest_*``) on the model's PHNN where it guides the plan; unused (and
+    logged once) where ``use_phnn`` is false or the checkpoint has no enabled PHNN."""
+    from nuplan_pidimt.inference import configure_phnn, phnn_guides
+
+    if cfg.phnn_steps is None and cfg.phnn_rest_steps is None:
+        return
+    if not phnn_guides(model, cfg.use_phnn):
+        logger.info("PiDiMTPlanner: phnn_steps / phnn_rest_steps unused: the PHNN does not guide this plan "
+                    "(use_phnn=%s, checkpoint without an enabled PHNN or use_phnn false)", cfg.use_phnn)
+        return
+    configure_phnn(model, cfg.phnn_steps, cfg.phnn_rest_steps, cfg.phnn_rest_speed_mps, cfg.phnn_rest_max_travel_m)
 
 
 class PiDiMTPlanner(AbstractPlanner):
@@ -371,10 +379,7 @@ class PiDiMTPlanner(AbstractPlanner):
             path = resolve_checkpoint_path(self._cfg.checkpoint_path)
             ckpt = load_checkpoint(path)
             self._model = build_model(ckpt, use_ema=True, device=self._device)
-            from nuplan_pidimt.inference import configure_phnn
-
-            configure_phnn(self._model, self._cfg.phnn_steps, self._cfg.phnn_rest_steps,
-                           self._cfg.phnn_rest_speed_mps, self._cfg.phnn_rest_max_travel_m)
+            _configure_phnn(self._model, self._cfg)
             self._features_cfg = self._model.cfg.features  # type: ignore[union-attr]
             if self._cfg.torch_compile:
                 self._model.compile_inference()  # type: ignore[union-attr, operator]

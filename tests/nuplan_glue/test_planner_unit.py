@@ -175,6 +175,10 @@ def test_model_path_is_deterministic_per_seed(tmp_path, monkeypatch):
 
     with pytest.raises(ValueError, match="num_steps"):
         check_planner_setup(checkpoint_path=ckpt, device="cpu", phnn_steps=10_000)
+    # with use_phnn=false the PHNN settings are unused, not an error (planner=pidimt sets phnn_rest_steps)
+    p = PiDiMTPlanner(checkpoint_path=ckpt, device="cpu", solver_steps=2, use_phnn=False, phnn_rest_steps=12)
+    p.initialize(init)
+    assert p._model.phnn.rest_steps is None
 
 
 def test_one_mode_selects_model_and_refinement():
@@ -255,12 +259,10 @@ def test_sub_configs_are_typed_at_construction():
     ({"use_phnn": "yes"}, "use_phnn"),
     ({"phnn_steps": 0}, "phnn_steps"),
     ({"phnn_steps": 2.5}, "phnn_steps"),
-    ({"phnn_steps": 20, "use_phnn": False}, "phnn_steps.*use_phnn"),
     ({"phnn_rest_steps": 0}, "phnn_rest_steps"),
     ({"phnn_rest_speed_mps": float("nan")}, "phnn_rest_speed_mps"),
     ({"phnn_rest_speed_mps": 0.0}, "phnn_rest_speed_mps"),
     ({"phnn_rest_max_travel_m": float("inf")}, "phnn_rest_max_travel_m"),
-    ({"phnn_rest_steps": 20, "use_phnn": False}, "phnn_rest_steps.*use_phnn"),
     ({"fallback_decel_mps2": float("nan")}, "fallback_decel_mps2"),
     ({"smoothing_window": 2.5}, "smoothing_window"),
     ({"num_threads": float("nan")}, "num_threads"),
