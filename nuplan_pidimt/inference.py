@@ -28,6 +28,7 @@ from torch import Tensor, nn
 
 from nuplan_pidimt.diffusion.sde import VPSDE
 from nuplan_pidimt.diffusion.solver import DPMSolverPP
+from nuplan_pidimt.physics.phnn import REST_SPEED_MPS
 from nuplan_pidimt.postprocess.pipeline import PostProcessing
 
 
@@ -79,7 +80,7 @@ def phnn_guides(model: nn.Module, use_phnn: Optional[bool] = None) -> bool:
 
 
 def configure_phnn(model: nn.Module, steps: Optional[int] = None, rest_steps: Optional[int] = None,
-                   rest_speed_mps: float = 0.2, rest_max_travel_m: Optional[float] = None) -> None:
+                   rest_speed_mps: float = REST_SPEED_MPS, rest_max_travel_m: Optional[float] = None) -> None:
     """Run-time settings of the model's PHNN: ``steps`` future frames refined (None: the checkpoint's S) and, from
     rest (speed below ``rest_speed_mps``; with ``rest_max_travel_m``, a backbone plan staying that near),
     ``rest_steps`` (None: S as well). A ValueError when a setting is given but the model has no enabled PHNN, or a

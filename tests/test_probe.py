@@ -111,10 +111,10 @@ def test_standstill_probe_takes_stopped_egos_behind_a_standing_lead():
         x = sample_plans(model, scene, temperature=0.0).ego[0, :, 0]
     assert row["travel_8s_m"] == pytest.approx(float(x[-1]), abs=0.01)
     assert row["overrun_m"] == pytest.approx(float(x.max()) - (7.6 - (5.0 - REAR_OVERHANG_M)), abs=0.01)
+    assert row["travel_1s_m"] == pytest.approx(float(x[9]), abs=0.01)
     assert out["summary"]["samples"] == 2
     with pytest.raises(ValueError, match="behind a standing lead"):
         probe_standstill(model, items[:1])
-    assert row["travel_1s_m"] == pytest.approx(float(x[9]), abs=0.01)
 
 
 def test_tracker_reference_speed_reads_the_devkit_lqr_fit_at_its_1s_look_ahead():

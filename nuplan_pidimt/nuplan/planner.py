@@ -53,6 +53,7 @@ from nuplan_pidimt.features.trajectory import fallback_plan, plan_dynamics, stee
 from nuplan_pidimt.nuplan.debug_record import PlanDebugRecorder
 from nuplan_pidimt.nuplan.feature_builder import corrected_route, raw_scene_from_simulation
 from nuplan_pidimt.nuplan.map_reader import MapReader
+from nuplan_pidimt.physics.phnn import REST_SPEED_MPS
 
 if TYPE_CHECKING:  # pragma: no cover - imported where a planner refines (see _refine_config)
     from nuplan_pidimt.nuplan.refine_adapter import RefineAdapterConfig
@@ -127,7 +128,7 @@ class PiDiMTPlannerConfig:
     use_phnn: Optional[bool] = None  # None -> on when the checkpoint's model has an enabled PHNN
     phnn_steps: Optional[int] = None  # future frames the PHNN refines (S); None -> the checkpoint's
     phnn_rest_steps: Optional[int] = None  # ... from rest (speed below phnn_rest_speed_mps); None -> S as well
-    phnn_rest_speed_mps: float = 0.2  # [m/s] "at rest" for phnn_rest_steps (the devkit LQR's stopping_velocity)
+    phnn_rest_speed_mps: float = REST_SPEED_MPS  # [m/s] "at rest" for phnn_rest_steps (the LQR's stopping_velocity)
     phnn_rest_max_travel_m: Optional[float] = None  # [m] ... and only if the plan stays this near (None: any plan)
     seed: int = 0  # base seed; step i uses seed + i
     mode: PlannerMode = PlannerMode.MODEL  # model | model_refine | refine_only (hydra gives the value's string)
@@ -321,7 +322,7 @@ def check_planner_setup(**kwargs: Any) -> PiDiMTPlannerConfig:
 
 def _configure_phnn(model: torch.nn.Module, cfg: PiDiMTPlannerConfig) -> None:
     """The PHNN settings (``phnn_steps``, ``phnn_rest_*``) on the model's PHNN where it guides the plan; unused (and
-    logged once) where ``use_phnn`` is false or the checkpoint has no enabled PHNN."""
+    logged) where ``use_phnn`` is false or the checkpoint has no enabled PHNN."""
     from nuplan_pidimt.inference import configure_phnn, phnn_guides
 
     if cfg.phnn_steps is None and cfg.phnn_rest_steps is None:

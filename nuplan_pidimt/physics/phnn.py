@@ -59,17 +59,19 @@ Glossary: B batch, T future steps, S = num_steps refined steps, V past frames, D
 """
 from __future__ import annotations
 
-import math
-import numbers
 from dataclasses import dataclass
 from typing import Mapping, Optional, Tuple
 
 import torch
 from torch import Tensor, nn
 
-from nuplan_pidimt.config import FeatureConfig, PHNNConfig
+from nuplan_pidimt.config import FeatureConfig, PHNNConfig, check_number
 from nuplan_pidimt.geometry.path import interpolate_path, kinematic_path, path_arclength, unit_vector
 from nuplan_pidimt.schema import AgentChannel, FutureChannel
+
+
+# [m/s] "at rest" for the rest segment (set_rest_steps): nuplan-devkit's LQR tracker's stopping_velocity
+REST_SPEED_MPS = 0.2
 
 
 @dataclass
@@ -165,6 +167,8 @@ class PortHamiltonianGuidance(nn.Module):
     :param gradient: ``autograd`` (default; any H) or ``analytic`` (only H = p^2/2m: dH/dq = 0, dH/dp = p/m).
     """
 
+    _OWNER = "PortHamiltonianGuidance"  # names the fields in validation errors
+
     def __init__(self, phnn_cfg: PHNNConfig, feature_cfg: FeatureConfig, d_model: int,
                  awavg_mode: str = "longitudinal", remainder: Optional[str] = None, allow_reverse: bool = False,
                  max_accel_mps2: float = 8.0, dissipation: float = 0.0, gradient: str = "autograd") -> None:
@@ -216,7 +220,7 @@ class PortHamiltonianGuidance(nn.Module):
         self.register_buffer("q_mask", torch.ones(self.num_steps))  # paper: "currently all ones"
         self.register_buffer("p_mask", torch.ones(self.num_steps))
         self.rest_steps: Optional[int] = None  # set_rest_steps: frames refined from rest (None: always S)
-        self.rest_speed_mps = 0.2
+        self.rest_speed_mps = REST_SPEED_MPS
         self.rest_max_travel_m: Optional[float] = None
 
     def set_num_steps(self, num_steps: int) -> None:
@@ -226,16 +230,13 @@ class PortHamiltonianGuidance(nn.Module):
         segment holds it for longer. Behind a standing lead a stopped ego's a_est is about 0, so the plan stands still
         for the whole segment, which is what the devkit's LQR tracker reads (its reference speed at a 1 s
         look-ahead; docs/design.md, "The PHNN segment and the tracker's look-ahead")."""
-        if isinstance(num_steps, bool) or not isinstance(num_steps, numbers.Integral) \
-                or not 1 <= num_steps <= self.feature_cfg.future_steps:
-            raise ValueError(f"PHNN num_steps must be an integer in [1, future_steps="
-                             f"{self.feature_cfg.future_steps}], got {num_steps!r}")
+        check_number(self._OWNER, "num_steps", num_steps, 1, self.feature_cfg.future_steps, integer=True)
         device = self.q_mask.device
         self.num_steps = int(num_steps)
         self.q_mask = torch.ones(self.num_steps, device=device)
         self.p_mask = torch.ones(self.num_steps, device=device)
 
-    def set_rest_steps(self, rest_steps: Optional[int], rest_speed_mps: float = 0.2,
+    def set_rest_steps(self, rest_steps: Optional[int], rest_speed_mps: float = REST_SPEED_MPS,
                        rest_max_travel_m: Optional[float] = None) -> None:
         """From rest, refine ``rest_steps`` future frames instead of S (None: always S).
 
@@ -246,17 +247,10 @@ class PortHamiltonianGuidance(nn.Module):
         tracker reads (docs/design.md, "The PHNN segment and the tracker's look-ahead"). With
         ``rest_max_travel_m`` only a resting ego whose backbone plan stays within that distance of it (no frame
         farther) gets the longer segment: a plan that drives off is a start, and keeps S."""
-        if rest_max_travel_m is not None and (isinstance(rest_max_travel_m, bool)
-                                              or not isinstance(rest_max_travel_m, numbers.Real)
-                                              or not math.isfinite(rest_max_travel_m) or rest_max_travel_m <= 0):
-            raise ValueError(f"PHNN rest_max_travel_m must be null or a finite number > 0, got {rest_max_travel_m!r}")
-        if rest_steps is not None and (isinstance(rest_steps, bool) or not isinstance(rest_steps, numbers.Integral)
-                                       or not 1 <= rest_steps <= self.feature_cfg.future_steps):
-            raise ValueError(f"PHNN rest_steps must be null or an integer in [1, future_steps="
-                             f"{self.feature_cfg.future_steps}], got {rest_steps!r}")
-        if isinstance(rest_speed_mps, bool) or not isinstance(rest_speed_mps, numbers.Real) \
-                or not math.isfinite(rest_speed_mps) or rest_speed_mps <= 0:
-            raise ValueError(f"PHNN rest_speed_mps must be a finite number > 0, got {rest_speed_mps!r}")
+        check_number(self._OWNER, "rest_steps", rest_steps, 1, self.feature_cfg.future_steps, integer=True,
+                     optional=True)
+        check_number(self._OWNER, "rest_speed_mps", rest_speed_mps, 0, low_open=True)
+        check_number(self._OWNER, "rest_max_travel_m", rest_max_travel_m, 0, low_open=True, optional=True)
         self.rest_steps = None if rest_steps is None else int(rest_steps)
         self.rest_speed_mps = float(rest_speed_mps)
         self.rest_max_travel_m = None if rest_max_travel_m is None else float(rest_max_travel_m)
