@@ -219,6 +219,9 @@ def _probe_parser(sub: Any, name: str, help_: str, samples: int, stride: int) ->
                    help="... from rest, below 0.2 m/s (the planner's phnn_rest_steps; default: as --phnn-steps)")
     s.add_argument("--phnn-rest-max-travel", type=float, default=None,
                    help="[m] ... only where the plan stays this near (the planner's phnn_rest_max_travel_m)")
+    s.add_argument("--phnn-plan-brake", type=float, default=None, metavar="MAX_TRAVEL_M",
+                   help="[m] a plan this near bounds the PHNN by its braking (the planner's "
+                        "phnn_plan_brake_max_travel_m)")
     return s
 
 
@@ -244,7 +247,8 @@ def main(argv: Optional[List[str]] = None) -> int:
     try:
         path = resolve_checkpoint_path(args.checkpoint)
         model = build_model(load_checkpoint(path), path=path)
-        configure_phnn(model, args.phnn_steps, args.phnn_rest_steps, rest_max_travel_m=args.phnn_rest_max_travel)
+        configure_phnn(model, args.phnn_steps, args.phnn_rest_steps, rest_max_travel_m=args.phnn_rest_max_travel,
+                       plan_brake_max_travel_m=args.phnn_plan_brake)
         if not Path(args.cache).is_dir():
             raise ValueError(f"--cache {args.cache}: not a directory")
         dataset = ShardDataset(args.cache, expect_features=model.cfg.features)

@@ -146,6 +146,22 @@ def future_accel_target(agents_future_ego: Tensor, future_mask_ego: Tensor, curr
     return (v_s - v0_mps) / (s * dt_s), valid
 
 
+def plan_accel(plan: Tensor, v0_mps: Tensor, num_steps: int, dt_s: float) -> Tensor:
+    """[B] constant acceleration [m/s^2] that best fits a plan's first ``num_steps`` frames from the current speed.
+
+    Least squares of the plan's arc length c_k at t_k = k dt against ``c = v0 t + a t^2 / 2``:
+    ``a = 2 sum_k (c_k - v0 t_k) t_k^2 / sum_k t_k^4`` (k = 1..S).
+
+    :param plan: [B, 1 + T, >= 2] (x, y, ...) with frame 0 = the current position. :param v0_mps: [B].
+    """
+    if not 1 <= num_steps < plan.shape[1]:
+        raise ValueError(f"plan_accel: num_steps={num_steps} must be in [1, T={plan.shape[1] - 1}]")
+    c, _ = path_arclength(plan[..., 0:2])  # [B, 1 + T]
+    t = torch.arange(1, num_steps + 1, device=plan.device, dtype=plan.dtype) * dt_s  # [S]
+    y = c[:, 1:num_steps + 1] - v0_mps.to(plan.dtype).unsqueeze(-1) * t  # [B, S]
+    return 2.0 * (y * t * t).sum(-1) / (t ** 4).sum()
+
+
 class _MLP(nn.Sequential):
     def __init__(self, d_in: int, hidden: int, d_out: int) -> None:
         super().__init__(nn.Linear(d_in, hidden), nn.SiLU(), nn.Linear(hidden, hidden), nn.SiLU(),
@@ -222,6 +238,7 @@ class PortHamiltonianGuidance(nn.Module):
         self.rest_steps: Optional[int] = None  # set_rest_steps: frames refined from rest (None: always S)
         self.rest_speed_mps = REST_SPEED_MPS
         self.rest_max_travel_m: Optional[float] = None
+        self.plan_brake_max_travel_m: Optional[float] = None  # set_plan_brake: bound Q_nc by a stop plan's braking
 
     def set_num_steps(self, num_steps: int) -> None:
         """Refine ``num_steps`` future frames from now on (run time; the trained weights do not depend on S).
@@ -254,6 +271,17 @@ class PortHamiltonianGuidance(nn.Module):
         self.rest_steps = None if rest_steps is None else int(rest_steps)
         self.rest_speed_mps = float(rest_speed_mps)
         self.rest_max_travel_m = None if rest_max_travel_m is None else float(rest_max_travel_m)
+
+    def set_plan_brake(self, max_travel_m: Optional[float]) -> None:
+        """Where the backbone plan stays within ``max_travel_m`` of the ego (a stop plan), bound the port force by the
+        plan's own braking: ``Q_nc = m min(a_est, a_plan)`` (None: ``Q_nc = m a_est`` always, the paper's model).
+
+        a_plan is the least-squares constant acceleration of the backbone plan's arc length over the first S frames
+        from the current speed (:func:`plan_accel`). The PHNN then never re-times a stop plan faster than the
+        backbone brakes it; a plan that drives on, or a_est below a_plan, is unchanged (docs/design.md, "The
+        PHNN's port force on a stop plan")."""
+        check_number(self._OWNER, "plan_brake_max_travel_m", max_travel_m, 0, low_open=True, optional=True)
+        self.plan_brake_max_travel_m = None if max_travel_m is None else float(max_travel_m)
 
     # ------------------------------------------------------------------ 1-2. acceleration estimate
     def a_wavg(self, batch: Mapping[str, Tensor]) -> Tensor:
@@ -398,16 +426,21 @@ class PortHamiltonianGuidance(nn.Module):
         v0 = longitudinal_speed_history(batch["agents_past"])[:, -1]  # [B] current speed along heading [m/s]
         q0 = torch.zeros_like(v0)  # arc length of the current position
         p0 = self.mass_kg * v0  # p = m v
-        q, p = self.integrate(q0, p0, self.mass_kg * est)  # Q_nc = m a_est (F = m a)
+        travel = (plan[:, 1:, 0:2] - plan[:, :1, 0:2]).norm(dim=-1).amax(dim=1)  # [B] farthest plan frame [m]
+        accel = est  # [B] the acceleration of the port force
+        if self.plan_brake_max_travel_m is not None:  # a stop plan: no faster than the backbone brakes (set_plan_brake)
+            a_plan = plan_accel(plan, v0, self.num_steps, self.dt_s).clamp(-self.max_accel_mps2, self.max_accel_mps2)
+            stop_plan = travel < self.plan_brake_max_travel_m
+            accel = torch.where(stop_plan, torch.minimum(est, a_plan.to(est.dtype)), est)
+        q, p = self.integrate(q0, p0, self.mass_kg * accel)  # Q_nc = m a (F = m a)
         trajectory = self.reinject(plan, q.to(plan.dtype))
         if self.rest_steps is not None:  # from rest: the longer segment (set_rest_steps)
             at_rest = v0.abs() < self.rest_speed_mps  # [B]
             if self.rest_max_travel_m is not None:  # ... and a plan that stays near (a plan that drives off starts)
-                travel = (plan[:, 1:, 0:2] - plan[:, :1, 0:2]).norm(dim=-1).amax(dim=1)  # [B]
                 at_rest = at_rest & (travel < self.rest_max_travel_m)
             if bool(at_rest.any()):
                 ones = torch.ones(self.rest_steps, device=q0.device, dtype=self.q_mask.dtype)
-                q_rest, _ = self.integrate(q0, p0, self.mass_kg * est, ones, ones)
+                q_rest, _ = self.integrate(q0, p0, self.mass_kg * accel, ones, ones)
                 rested = self.reinject(plan, q_rest.to(plan.dtype))
                 trajectory = torch.where(at_rest[:, None, None], rested, trajectory)
         return PHNNOutput(trajectory=trajectory, a_est=est, a_wavg=a_w, q=q, p=p)
@@ -418,5 +451,5 @@ class PortHamiltonianGuidance(nn.Module):
                 f"{self.hamiltonian_net is not None}, gradient={self.gradient}")
 
 
-__all__ = ["PortHamiltonianGuidance", "PHNNOutput", "window_mean_accel", "future_accel_target",
+__all__ = ["PortHamiltonianGuidance", "PHNNOutput", "window_mean_accel", "future_accel_target", "plan_accel",
            "longitudinal_speed_history"]
