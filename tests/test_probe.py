@@ -79,6 +79,9 @@ def test_cli_prints_a_summary_and_refuses_a_missing_cache(tmp_path: Path, capsys
     assert main(["stopped-car", "--checkpoint", str(ckpt), "--cache", str(tmp_path / "cache"), "--samples", "1",
                  "--stride", "1", "--min-speed", "2", "--phnn-steps", "1000"]) == 2
     assert "num_steps" in capsys.readouterr().err
+    assert main(["stopped-car", "--checkpoint", str(ckpt), "--cache", str(tmp_path / "cache"), "--samples", "1",
+                 "--stride", "1", "--min-speed", "2", "--phnn-plan-brake", "-1"]) == 2
+    assert "plan_brake_max_travel_m" in capsys.readouterr().err
 
 
 def _standstill_item(ego_speed_mps: float, lead_x_m: float, lead_speed_mps: float = 0.0):

@@ -9,7 +9,7 @@ import torch
 
 from nuplan_pidimt.config import FeatureConfig, PHNNConfig
 from nuplan_pidimt.geometry.path import interpolate_path
-from nuplan_pidimt.physics.phnn import PortHamiltonianGuidance, future_accel_target, window_mean_accel
+from nuplan_pidimt.physics.phnn import PortHamiltonianGuidance, future_accel_target, plan_accel, window_mean_accel
 from nuplan_pidimt.schema import AgentChannel
 
 FEAT = FeatureConfig(past_frames=8, future_steps=12, num_neighbors=2, num_predicted_neighbors=1,
@@ -387,3 +387,54 @@ def test_rest_max_travel_keeps_s_for_a_resting_ego_whose_plan_drives_off() -> No
     assert torch.equal(after[0, 1:10, 0], torch.zeros(9))  # creeps 0.6 m < 5 m: held for 9 frames
     with pytest.raises(ValueError, match="rest_max_travel_m"):
         phnn.set_rest_steps(9, rest_max_travel_m=-1.0)
+
+
+def braking_plan(v0_mps: float, a_mps2: float) -> torch.Tensor:
+    """[1, 1 + T, 4] along +x with x(t) = v0 t + a t^2 / 2 (frame 0 = now)."""
+    t = torch.arange(FEAT.future_steps + 1, dtype=torch.float32) * DT
+    plan = torch.zeros(1, FEAT.future_steps + 1, 4)
+    plan[..., 0] = v0_mps * t + 0.5 * a_mps2 * t * t
+    plan[..., 2] = 1.0
+    return plan
+
+
+def test_plan_accel_is_the_constant_acceleration_of_the_plan() -> None:
+    # x = 3 t - t^2 (a = -2 m/s^2) fits exactly; the fit uses the first S frames only
+    plan = braking_plan(3.0, -2.0)
+    plan[:, 6:, 0] = 100.0  # frames after S = 5 do not enter
+    assert plan_accel(plan, torch.tensor([3.0]), 5, DT).item() == pytest.approx(-2.0, abs=1e-4)
+    # from 3 m/s a plan that stands still (x = 0): c - v0 t = -3 t, a = 2 sum(-3 t^3) / sum(t^4)
+    t = torch.arange(1, 6, dtype=torch.float64) * DT
+    expect = float(2.0 * (-3.0 * t ** 3).sum() / (t ** 4).sum())
+    assert plan_accel(straight_plan(1, 0.0), torch.tensor([3.0]), 5, DT).item() == pytest.approx(expect, rel=1e-5)
+    with pytest.raises(ValueError, match="num_steps"):
+        plan_accel(plan, torch.tensor([3.0]), FEAT.future_steps + 1, DT)
+
+
+def test_plan_brake_bounds_the_force_by_a_stop_plans_braking() -> None:
+    # ego 0 at 3 m/s under a plan braking at -2 m/s^2 (2.16 m in 1.2 s, a stop plan below 5 m); ego 1 at 3 m/s
+    # under a plan driving off at 1 m per frame (12 m). a_est = +1 for both.
+    plan = torch.cat([braking_plan(3.0, -2.0), straight_plan(1, spacing_m=1.0)])
+    batch, pooled, a = make_batch(2, [3.0, 3.0]), torch.zeros(2, D), torch.tensor([1.0])
+    phnn = make_phnn(num_steps=5, remainder="translate")
+    with torch.no_grad():
+        before = phnn(plan, batch, pooled, a_est=a)
+        phnn.set_plan_brake(5.0)
+        after = phnn(plan, batch, pooled, a_est=a)
+    assert torch.equal(after.trajectory[1], before.trajectory[1])  # drives off: a_est as before
+    assert torch.equal(after.a_est, before.a_est)  # a_est stays the network's estimate
+    # stop plan: symplectic Euler under a = min(1, -2) = -2, q_s = s dt v0 + dt^2 a s (s - 1) / 2
+    s_idx = torch.arange(6, dtype=torch.float32)
+    q_expect = s_idx * DT * 3.0 + DT * DT * -2.0 * s_idx * (s_idx - 1) / 2
+    assert torch.allclose(after.q[0], q_expect, atol=1e-5)
+    assert torch.allclose(before.q[0], s_idx * DT * 3.0 + DT * DT * 1.0 * s_idx * (s_idx - 1) / 2, atol=1e-5)
+    # an a_est that brakes harder than the plan is kept
+    with torch.no_grad():
+        hard = phnn(plan, batch, pooled, a_est=torch.tensor([-3.0]))
+    assert torch.allclose(hard.q[0], s_idx * DT * 3.0 + DT * DT * -3.0 * s_idx * (s_idx - 1) / 2, atol=1e-5)
+    for bad in (0.0, -1.0, float("nan"), float("inf")):
+        with pytest.raises(ValueError, match="plan_brake_max_travel_m"):
+            phnn.set_plan_brake(bad)
+    phnn.set_plan_brake(None)
+    with torch.no_grad():
+        assert torch.equal(phnn(plan, batch, pooled, a_est=a).trajectory, before.trajectory)
