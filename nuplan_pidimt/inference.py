@@ -81,21 +81,28 @@ def phnn_guides(model: nn.Module, use_phnn: Optional[bool] = None) -> bool:
 
 def configure_phnn(model: nn.Module, steps: Optional[int] = None, rest_steps: Optional[int] = None,
                    rest_speed_mps: float = REST_SPEED_MPS, rest_max_travel_m: Optional[float] = None,
-                   plan_brake_max_travel_m: Optional[float] = None) -> None:
+                   plan_brake_max_travel_m: Optional[float] = None,
+                   path_min_turn_radius_m: Optional[float] = None) -> None:
     """Run-time settings of the model's PHNN: ``steps`` future frames refined (None: the checkpoint's S) and, from
     rest (speed below ``rest_speed_mps``; with ``rest_max_travel_m``, a backbone plan staying that near),
     ``rest_steps`` (None: S as well); with ``plan_brake_max_travel_m``, a backbone plan staying that near bounds the
-    port force by its own braking (``PortHamiltonianGuidance.set_plan_brake``). A ValueError when a setting is
-    given but the model has no enabled PHNN, or a value is out of range."""
-    if steps is None and rest_steps is None and plan_brake_max_travel_m is None:
+    port force by its own braking (``PortHamiltonianGuidance.set_plan_brake``); with ``path_min_turn_radius_m``, the
+    refined frames are placed on the plan's path projected onto a forward curve of that radius (None: the
+    checkpoint's ``PHNNConfig.path_min_turn_radius_m``). A ValueError when a setting is given but the model has no
+    enabled PHNN, or a value is out of range."""
+    given = {"phnn_steps": steps, "phnn_rest_steps": rest_steps, "phnn_plan_brake_max_travel_m":
+             plan_brake_max_travel_m, "phnn_path_min_turn_radius_m": path_min_turn_radius_m}
+    if all(v is None for v in given.values()):
         return
     if _phnn_stage(model, None) is None:
-        raise ValueError(f"phnn_steps={steps}, phnn_rest_steps={rest_steps}, phnn_plan_brake_max_travel_m="
-                         f"{plan_brake_max_travel_m} but the model has no enabled PHNN module")
+        named = ", ".join(f"{k}={v}" for k, v in given.items() if v is not None)
+        raise ValueError(f"{named} but the model has no enabled PHNN module")
     if steps is not None:
         model.phnn.set_num_steps(steps)
     model.phnn.set_rest_steps(rest_steps, rest_speed_mps, rest_max_travel_m)
     model.phnn.set_plan_brake(plan_brake_max_travel_m)
+    if path_min_turn_radius_m is not None:
+        model.phnn.set_path_min_turn_radius(path_min_turn_radius_m)
 
 
 def _initial_latent(cur_n: Tensor, future_steps: int, temperature: float,

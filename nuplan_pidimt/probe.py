@@ -222,6 +222,9 @@ def _probe_parser(sub: Any, name: str, help_: str, samples: int, stride: int) ->
     s.add_argument("--phnn-plan-brake", type=float, default=None, metavar="MAX_TRAVEL_M",
                    help="[m] a plan this near bounds the PHNN by its braking (the planner's "
                         "phnn_plan_brake_max_travel_m)")
+    s.add_argument("--phnn-path-radius", type=float, default=None, metavar="RADIUS_M",
+                   help="[m] the PHNN's frames on a forward path of this radius (the planner's "
+                        "phnn_path_min_turn_radius_m)")
     return s
 
 
@@ -248,7 +251,8 @@ def main(argv: Optional[List[str]] = None) -> int:
         path = resolve_checkpoint_path(args.checkpoint)
         model = build_model(load_checkpoint(path), path=path)
         configure_phnn(model, args.phnn_steps, args.phnn_rest_steps, rest_max_travel_m=args.phnn_rest_max_travel,
-                       plan_brake_max_travel_m=args.phnn_plan_brake)
+                       plan_brake_max_travel_m=args.phnn_plan_brake,
+                       path_min_turn_radius_m=args.phnn_path_radius)
         if not Path(args.cache).is_dir():
             raise ValueError(f"--cache {args.cache}: not a directory")
         dataset = ShardDataset(args.cache, expect_features=model.cfg.features)

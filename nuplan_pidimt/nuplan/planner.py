@@ -131,6 +131,7 @@ class PiDiMTPlannerConfig:
     phnn_rest_speed_mps: float = REST_SPEED_MPS  # [m/s] "at rest" for phnn_rest_steps (the LQR's stopping_velocity)
     phnn_rest_max_travel_m: Optional[float] = None  # [m] ... and only if the plan stays this near (None: any plan)
     phnn_plan_brake_max_travel_m: Optional[float] = None  # [m] a plan this near: PHNN no faster than it brakes (None: off)
+    phnn_path_min_turn_radius_m: Optional[float] = None  # [m] PHNN frames on a forward path of this radius (None: ckpt's)
     seed: int = 0  # base seed; step i uses seed + i
     mode: PlannerMode = PlannerMode.MODEL  # model | model_refine | refine_only (hydra gives the value's string)
     # the refinement's settings, RefineConfig fields over its defaults (its `mode` follows `mode`); None -> its
@@ -179,6 +180,8 @@ class PiDiMTPlannerConfig:
         check_number(own, "phnn_rest_speed_mps", self.phnn_rest_speed_mps, 0, low_open=True)
         check_number(own, "phnn_rest_max_travel_m", self.phnn_rest_max_travel_m, 0, low_open=True, optional=True)
         check_number(own, "phnn_plan_brake_max_travel_m", self.phnn_plan_brake_max_travel_m, 0, low_open=True,
+                     optional=True)
+        check_number(own, "phnn_path_min_turn_radius_m", self.phnn_path_min_turn_radius_m, 0, low_open=True,
                      optional=True)
         check_bool(own, "debug_record", self.debug_record)
         check_number(own, "seed", self.seed, integer=True)
@@ -324,19 +327,20 @@ def check_planner_setup(**kwargs: Any) -> PiDiMTPlannerConfig:
 
 
 def _configure_phnn(model: torch.nn.Module, cfg: PiDiMTPlannerConfig) -> None:
-    """The PHNN settings (``phnn_steps``, ``phnn_rest_*``, ``phnn_plan_brake_max_travel_m``) on the model's PHNN where
-    it guides the plan; unused (and logged) where ``use_phnn`` is false or the checkpoint has no enabled PHNN."""
+    """The PHNN settings (``phnn_steps``, ``phnn_rest_*``, ``phnn_plan_brake_max_travel_m``,
+    ``phnn_path_min_turn_radius_m``) on the model's PHNN where it guides the plan; unused (and logged) where
+    ``use_phnn`` is false or the checkpoint has no enabled PHNN."""
     from nuplan_pidimt.inference import configure_phnn, phnn_guides
 
-    if cfg.phnn_steps is None and cfg.phnn_rest_steps is None and cfg.phnn_plan_brake_max_travel_m is None:
+    settings = (cfg.phnn_steps, cfg.phnn_rest_steps, cfg.phnn_plan_brake_max_travel_m, cfg.phnn_path_min_turn_radius_m)
+    if all(v is None for v in settings):
         return
     if not phnn_guides(model, cfg.use_phnn):
-        logger.info("PiDiMTPlanner: phnn_steps / phnn_rest_steps / phnn_plan_brake_max_travel_m unused: the PHNN "
-                    "does not guide this plan (use_phnn=%s, checkpoint without an enabled PHNN or use_phnn false)",
-                    cfg.use_phnn)
+        logger.info("PiDiMTPlanner: the phnn_* settings are unused: the PHNN does not guide this plan (use_phnn=%s, "
+                    "checkpoint without an enabled PHNN or use_phnn false)", cfg.use_phnn)
         return
     configure_phnn(model, cfg.phnn_steps, cfg.phnn_rest_steps, cfg.phnn_rest_speed_mps, cfg.phnn_rest_max_travel_m,
-                   cfg.phnn_plan_brake_max_travel_m)
+                   cfg.phnn_plan_brake_max_travel_m, cfg.phnn_path_min_turn_radius_m)
 
 
 class PiDiMTPlanner(AbstractPlanner):

@@ -152,7 +152,8 @@ def plan_accel(plan: Tensor, v0_mps: Tensor, num_steps: int, dt_s: float) -> Ten
     Least squares of the plan's arc length c_k at t_k = k dt against ``c = v0 t + a t^2 / 2``:
     ``a = 2 sum_k (c_k - v0 t_k) t_k^2 / sum_k t_k^4`` (k = 1..S).
 
-    :param plan: [B, 1 + T, >= 2] (x, y, ...) with frame 0 = the current position. :param v0_mps: [B].
+    :param plan: [B, 1 + T, >= 2] (x, y, ...) with frame 0 = the current position (or the placement path, [B, 1 + T, 2]).
+    :param v0_mps: [B].
     """
     if not 1 <= num_steps < plan.shape[1]:
         raise ValueError(f"plan_accel: num_steps={num_steps} must be in [1, T={plan.shape[1] - 1}]")
@@ -239,6 +240,7 @@ class PortHamiltonianGuidance(nn.Module):
         self.rest_speed_mps = REST_SPEED_MPS
         self.rest_max_travel_m: Optional[float] = None
         self.plan_brake_max_travel_m: Optional[float] = None  # set_plan_brake: bound Q_nc by a stop plan's braking
+        self.path_min_turn_radius_m: Optional[float] = phnn_cfg.path_min_turn_radius_m  # set_path_min_turn_radius
 
     def set_num_steps(self, num_steps: int) -> None:
         """Refine ``num_steps`` future frames from now on (run time; the trained weights do not depend on S).
@@ -282,6 +284,20 @@ class PortHamiltonianGuidance(nn.Module):
         PHNN's port force on a stop plan")."""
         check_number(self._OWNER, "plan_brake_max_travel_m", max_travel_m, 0, low_open=True, optional=True)
         self.plan_brake_max_travel_m = None if max_travel_m is None else float(max_travel_m)
+
+    def set_path_min_turn_radius(self, radius_m: Optional[float]) -> None:
+        """Place the refined frames on the plan's path projected onto a forward curve of at least ``radius_m``
+        (:func:`~nuplan_pidimt.geometry.path.kinematic_path`; None: on the raw path), overriding the checkpoint's
+        ``PHNNConfig.path_min_turn_radius_m`` at run time. The backbone's first frames can step backwards by a few
+        tenths of a metre; on the raw path a slow ego's segment walks back along them first (docs/design.md)."""
+        check_number(self._OWNER, "path_min_turn_radius_m", radius_m, 0, low_open=True, optional=True)
+        self.path_min_turn_radius_m = None if radius_m is None else float(radius_m)
+
+    def placement_path(self, plan: Tensor) -> Tensor:
+        """[B, 1 + T, 2] the path the refined frames are placed on: the plan's x, y, or its kinematic projection."""
+        xy = plan[..., 0:2]
+        radius = self.path_min_turn_radius_m
+        return xy if radius is None else kinematic_path(xy, radius)
 
     # ------------------------------------------------------------------ 1-2. acceleration estimate
     def a_wavg(self, batch: Mapping[str, Tensor]) -> Tensor:
@@ -385,8 +401,7 @@ class PortHamiltonianGuidance(nn.Module):
         """
         s_steps = q.shape[1] - 1  # S, or the rest segment's length
         xy, cs = plan[..., 0:2], plan[..., 2:4]
-        radius = self.cfg.path_min_turn_radius_m
-        path = xy if radius is None else kinematic_path(xy, radius)  # where the refined frames are placed
+        path = self.placement_path(plan)  # where the refined frames are placed
         c, _ = path_arclength(path)  # [B, 1 + T]
         if self.remainder == "shift":
             offset = q[:, -1:] - c[:, s_steps:s_steps + 1]  # [B, 1]
@@ -429,7 +444,8 @@ class PortHamiltonianGuidance(nn.Module):
         travel = (plan[:, 1:, 0:2] - plan[:, :1, 0:2]).norm(dim=-1).amax(dim=1)  # [B] farthest plan frame [m]
         accel = est  # [B] the acceleration of the port force
         if self.plan_brake_max_travel_m is not None:  # a stop plan: no faster than the backbone brakes (set_plan_brake)
-            a_plan = plan_accel(plan, v0, self.num_steps, self.dt_s).clamp(-self.max_accel_mps2, self.max_accel_mps2)
+            a_plan = plan_accel(self.placement_path(plan), v0, self.num_steps, self.dt_s)
+            a_plan = a_plan.clamp(-self.max_accel_mps2, self.max_accel_mps2)
             stop_plan = travel < self.plan_brake_max_travel_m
             accel = torch.where(stop_plan, torch.minimum(est, a_plan.to(est.dtype)), est)
         q, p = self.integrate(q0, p0, self.mass_kg * accel)  # Q_nc = m a (F = m a)

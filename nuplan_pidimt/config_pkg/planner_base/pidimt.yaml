@@ -18,6 +18,8 @@ phnn_rest_speed_mps: 0.2    # [m/s] "at rest" for phnn_rest_steps (the devkit LQ
 phnn_rest_max_travel_m: null # [m] ... only where the network's plan stays this near (null: any plan)
 phnn_plan_brake_max_travel_m: null # [m] a network plan staying this near bounds the PHNN's force by the plan's
                             # own braking (null: off, the paper's PHNN; docs/design.md)
+phnn_path_min_turn_radius_m: null # [m] the PHNN places its frames on the plan's path projected onto a forward
+                            # curve of this radius (null: the checkpoint's phnn.path_min_turn_radius_m)
 seed: 0                     # base seed; simulation step i samples with seed + i (deterministic runs)
 mode: model                 # model: the network's plan | model_refine: the network's plan refined by the PDM-style
                             # rules | refine_only: the rules alone, no network
