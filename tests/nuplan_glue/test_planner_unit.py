@@ -164,11 +164,13 @@ def test_model_path_is_deterministic_per_seed(tmp_path, monkeypatch):
 
     # phnn_steps: the model's PHNN refines that many frames; more than the features' horizon is refused up front
     p = PiDiMTPlanner(checkpoint_path=ckpt, device="cpu", solver_steps=2, phnn_steps=7, phnn_rest_steps=12,
-                      phnn_rest_speed_mps=0.3, phnn_rest_max_travel_m=4.0, phnn_plan_brake_max_travel_m=6.0)
+                      phnn_rest_speed_mps=0.3, phnn_rest_max_travel_m=4.0, phnn_plan_brake_max_travel_m=6.0,
+                      phnn_path_min_turn_radius_m=5.0)
     p.initialize(init)
     assert p._model.phnn.num_steps == 7 and p._model.phnn.q_mask.shape == (7,)
     assert p._model.phnn.rest_steps == 12 and p._model.phnn.rest_speed_mps == 0.3
     assert p._model.phnn.rest_max_travel_m == 4.0 and p._model.phnn.plan_brake_max_travel_m == 6.0
+    assert p._model.phnn.path_min_turn_radius_m == 5.0
     p.compute_trajectory(inp)
     assert p.fallback_reasons == {}, p.fallback_reasons
     from nuplan_pidimt.nuplan.planner import check_planner_setup
@@ -264,6 +266,7 @@ def test_sub_configs_are_typed_at_construction():
     ({"phnn_rest_speed_mps": 0.0}, "phnn_rest_speed_mps"),
     ({"phnn_rest_max_travel_m": float("inf")}, "phnn_rest_max_travel_m"),
     ({"phnn_plan_brake_max_travel_m": 0.0}, "phnn_plan_brake_max_travel_m"),
+    ({"phnn_path_min_turn_radius_m": float("nan")}, "phnn_path_min_turn_radius_m"),
     ({"fallback_decel_mps2": float("nan")}, "fallback_decel_mps2"),
     ({"smoothing_window": 2.5}, "smoothing_window"),
     ({"num_threads": float("nan")}, "num_threads"),

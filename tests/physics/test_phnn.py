@@ -438,3 +438,28 @@ def test_plan_brake_bounds_the_force_by_a_stop_plans_braking() -> None:
     phnn.set_plan_brake(None)
     with torch.no_grad():
         assert torch.equal(phnn(plan, batch, pooled, a_est=a).trajectory, before.trajectory)
+
+
+def test_path_radius_keeps_a_slow_egos_segment_from_walking_back_along_the_plan() -> None:
+    # the backbone's first two frames step back (x = -0.2, -0.1), then the plan drives on at 0.1 m per frame;
+    # an ego at 1 m/s with a_est = 0 covers 0.1 m per frame of arc length
+    plan = straight_plan(1, spacing_m=0.1)
+    plan[0, 1:, 0] -= 0.3
+    batch, pooled, a = make_batch(1, [1.0]), torch.zeros(1, D), torch.tensor([0.0])
+    phnn = make_phnn(num_steps=5, remainder="translate")
+    with torch.no_grad():
+        raw = phnn(plan, batch, pooled, a_est=a).trajectory[0, 1:6, 0]
+        phnn.set_path_min_turn_radius(5.0)
+        fwd = phnn(plan, batch, pooled, a_est=a).trajectory[0, 1:6, 0]
+    # raw path: arc length 0.1 k from the origin walks back to -0.2 first (0.2 m back), then forward
+    assert torch.allclose(raw, torch.tensor([-0.1, -0.2, -0.1, 0.0, 0.1]), atol=1e-5)
+    # forward path: x is the running maximum of max(x, 0), so the points behind the ego sit at the origin and
+    # the same arc lengths lie ahead of it
+    assert torch.allclose(fwd, torch.tensor([0.1, 0.2, 0.3, 0.4, 0.5]), atol=1e-5)
+    assert bool((fwd[1:] >= fwd[:-1]).all())
+    for bad in (0.0, -2.0, float("nan")):
+        with pytest.raises(ValueError, match="path_min_turn_radius_m"):
+            phnn.set_path_min_turn_radius(bad)
+    phnn.set_path_min_turn_radius(None)
+    with torch.no_grad():
+        assert torch.allclose(phnn(plan, batch, pooled, a_est=a).trajectory[0, 1:6, 0], raw)
