@@ -72,6 +72,9 @@ from nuplan_pidimt.schema import AgentChannel, FutureChannel
 
 # [m/s] "at rest" for the rest segment (set_rest_steps): nuplan-devkit's LQR tracker's stopping_velocity
 REST_SPEED_MPS = 0.2
+# [m/s^2] the harshest braking of the backbone's plan the PHNN follows (set_plan_brake); nuplan-devkit's comfort
+# bound on the longitudinal acceleration is -4.05
+PLAN_BRAKE_MAX_DECEL_MPS2 = 3.0
 
 
 @dataclass
@@ -240,6 +243,7 @@ class PortHamiltonianGuidance(nn.Module):
         self.rest_speed_mps = REST_SPEED_MPS
         self.rest_max_travel_m: Optional[float] = None
         self.plan_brake_max_travel_m: Optional[float] = None  # set_plan_brake: bound Q_nc by a stop plan's braking
+        self.plan_brake_max_decel_mps2 = PLAN_BRAKE_MAX_DECEL_MPS2
         self.path_min_turn_radius_m: Optional[float] = phnn_cfg.path_min_turn_radius_m  # set_path_min_turn_radius
 
     def set_num_steps(self, num_steps: int) -> None:
@@ -274,16 +278,21 @@ class PortHamiltonianGuidance(nn.Module):
         self.rest_speed_mps = float(rest_speed_mps)
         self.rest_max_travel_m = None if rest_max_travel_m is None else float(rest_max_travel_m)
 
-    def set_plan_brake(self, max_travel_m: Optional[float]) -> None:
+    def set_plan_brake(self, max_travel_m: Optional[float],
+                       max_decel_mps2: float = PLAN_BRAKE_MAX_DECEL_MPS2) -> None:
         """Where the backbone plan stays within ``max_travel_m`` of the ego (a stop plan), bound the port force by the
-        plan's own braking: ``Q_nc = m min(a_est, a_plan)`` (None: ``Q_nc = m a_est`` always, the paper's model).
+        plan's own braking: ``Q_nc = m min(a_est, max(a_plan, -max_decel_mps2))`` (None: ``Q_nc = m a_est`` always,
+        the paper's model).
 
-        a_plan is the least-squares constant acceleration of the backbone plan's arc length over the first S frames
-        from the current speed (:func:`plan_accel`). The PHNN then never re-times a stop plan faster than the
-        backbone brakes it; a plan that drives on, or a_est below a_plan, is unchanged (docs/design.md, "The
-        PHNN's port force on a stop plan")."""
+        a_plan is the least-squares constant acceleration of the placement path's arc length over the first S
+        frames from the current speed (:func:`plan_accel`). The PHNN then never re-times a stop plan faster than the
+        backbone brakes it, down to a comfortable deceleration (default 3 m/s^2; the devkit's comfort bound is
+        4.05): the backbone's first second is noisy, and its harshest braking is not what the tracker should
+        follow. A plan that drives on, or a_est below the bound, is unchanged (docs/design.md)."""
         check_number(self._OWNER, "plan_brake_max_travel_m", max_travel_m, 0, low_open=True, optional=True)
+        check_number(self._OWNER, "plan_brake_max_decel_mps2", max_decel_mps2, 0, low_open=True)
         self.plan_brake_max_travel_m = None if max_travel_m is None else float(max_travel_m)
+        self.plan_brake_max_decel_mps2 = float(max_decel_mps2)
 
     def set_path_min_turn_radius(self, radius_m: Optional[float]) -> None:
         """Place the refined frames on the plan's path projected onto a forward curve of at least ``radius_m``
@@ -445,7 +454,7 @@ class PortHamiltonianGuidance(nn.Module):
         accel = est  # [B] the acceleration of the port force
         if self.plan_brake_max_travel_m is not None:  # a stop plan: no faster than the backbone brakes (set_plan_brake)
             a_plan = plan_accel(self.placement_path(plan), v0, self.num_steps, self.dt_s)
-            a_plan = a_plan.clamp(-self.max_accel_mps2, self.max_accel_mps2)
+            a_plan = a_plan.clamp(-self.plan_brake_max_decel_mps2, self.max_accel_mps2)
             stop_plan = travel < self.plan_brake_max_travel_m
             accel = torch.where(stop_plan, torch.minimum(est, a_plan.to(est.dtype)), est)
         q, p = self.integrate(q0, p0, self.mass_kg * accel)  # Q_nc = m a (F = m a)
