@@ -432,9 +432,16 @@ def test_plan_brake_bounds_the_force_by_a_stop_plans_braking() -> None:
     with torch.no_grad():
         hard = phnn(plan, batch, pooled, a_est=torch.tensor([-3.0]))
     assert torch.allclose(hard.q[0], s_idx * DT * 3.0 + DT * DT * -3.0 * s_idx * (s_idx - 1) / 2, atol=1e-5)
+    # a stop plan braking at -5 m/s^2 is followed down to the comfortable bound only (default 3 m/s^2)
+    harsh = torch.cat([braking_plan(3.0, -5.0), straight_plan(1, spacing_m=1.0)])
+    with torch.no_grad():
+        bounded = phnn(harsh, batch, pooled, a_est=a)
+    assert torch.allclose(bounded.q[0], s_idx * DT * 3.0 + DT * DT * -3.0 * s_idx * (s_idx - 1) / 2, atol=1e-5)
     for bad in (0.0, -1.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="plan_brake_max_travel_m"):
             phnn.set_plan_brake(bad)
+    with pytest.raises(ValueError, match="plan_brake_max_decel_mps2"):
+        phnn.set_plan_brake(5.0, max_decel_mps2=0.0)
     phnn.set_plan_brake(None)
     with torch.no_grad():
         assert torch.equal(phnn(plan, batch, pooled, a_est=a).trajectory, before.trajectory)
