@@ -11,7 +11,7 @@ Glossary: B batch, K path points, M query arc lengths, T future frames.
 """
 from __future__ import annotations
 
-from typing import Tuple
+from typing import Optional, Tuple
 
 import torch
 from torch import Tensor
@@ -76,22 +76,33 @@ def place_on_path(plan: Tensor, arc_s: Tensor) -> Tensor:
     return torch.cat([plan[:, :1], torch.cat([pts, hdg], dim=-1)], dim=1)
 
 
-def kinematic_path(xy: Tensor, min_turn_radius_m: float) -> Tensor:
-    """Project the initial part of ego-frame paths onto what a forward-driving car can follow.
+def kinematic_path(xy: Tensor, min_turn_radius_m: float, heading_cs: Optional[Tensor] = None) -> Tensor:
+    """Project the initial part of paths onto what a forward-driving car can follow from point 0.
 
-    :param xy: [B, K, 2] path points in the current ego frame (point 0 = the origin, heading +x).
-    :param min_turn_radius_m: R [m]. On the prefix before the first point with x >= R, x becomes its running
-        maximum (clamped at >= 0: no backward steps) and |y| is clamped to R - sqrt(R^2 - x^2), the lateral offset
-        of a circle of radius R tangent to the heading at the origin. Points from there on are unchanged.
-    :returns: [B, K, 2] projected points.
+    :param xy: [B, K, 2] path points; point 0 is the car's position.
+    :param min_turn_radius_m: R [m]. In the car's frame (origin at point 0, +x along its heading), on the prefix
+        before the first point with x >= R, x becomes its running maximum (clamped at >= 0: no backward steps) and
+        |y| is clamped to R - sqrt(R^2 - x^2), the lateral offset of a circle of radius R tangent to the heading at
+        the origin. Points from there on are unchanged.
+    :param heading_cs: [B, 2] the car's heading (cos, sin) in the frame of ``xy``; None: +x (``xy`` in the car's
+        own frame, point 0 at the origin). A route-frame plan passes its frame 0's heading.
+    :returns: [B, K, 2] projected points, in the frame of ``xy``.
     """
     r = float(min_turn_radius_m)
-    x, y = xy[..., 0], xy[..., 1]  # [B, K]
+    origin = xy[:, :1]  # [B, 1, 2]
+    if heading_cs is None:
+        c, s = torch.ones_like(xy[:, :1, 0]), torch.zeros_like(xy[:, :1, 0])  # [B, 1]
+    else:
+        h = unit_vector(heading_cs)
+        c, s = h[:, None, 0], h[:, None, 1]
+    d = xy - origin
+    x, y = d[..., 0] * c + d[..., 1] * s, -d[..., 0] * s + d[..., 1] * c  # [B, K] in the car's frame
     reached = torch.cummax((x >= r).to(torch.int64), dim=-1).values.bool()  # at or after the first x >= R
     x_fwd = torch.cummax(x.clamp_min(0.0), dim=-1).values.clamp_max(r)
     bound = r - torch.sqrt((r * r - x_fwd * x_fwd).clamp_min(0.0))
     y_fwd = torch.maximum(torch.minimum(y, bound), -bound)
-    return torch.where(reached.unsqueeze(-1), xy, torch.stack([x_fwd, y_fwd], dim=-1))
+    back = torch.stack([origin[..., 0] + x_fwd * c - y_fwd * s, origin[..., 1] + x_fwd * s + y_fwd * c], dim=-1)
+    return torch.where(reached.unsqueeze(-1), xy, back)
 
 
 __all__ = ["unit_vector", "path_arclength", "interpolate_path", "place_on_path", "kinematic_path"]

@@ -303,10 +303,11 @@ class PortHamiltonianGuidance(nn.Module):
         self.path_min_turn_radius_m = None if radius_m is None else float(radius_m)
 
     def placement_path(self, plan: Tensor) -> Tensor:
-        """[B, 1 + T, 2] the path the refined frames are placed on: the plan's x, y, or its kinematic projection."""
+        """[B, 1 + T, 2] the path the refined frames are placed on: the plan's x, y, or its kinematic projection
+        from frame 0's pose (its position and heading: the ego frame's origin, or the ego in the route frame)."""
         xy = plan[..., 0:2]
         radius = self.path_min_turn_radius_m
-        return xy if radius is None else kinematic_path(xy, radius)
+        return xy if radius is None else kinematic_path(xy, radius, plan[:, 0, 2:4])
 
     # ------------------------------------------------------------------ 1-2. acceleration estimate
     def a_wavg(self, batch: Mapping[str, Tensor]) -> Tensor:

@@ -279,6 +279,13 @@ def test_kinematic_path_projection_hand_computed() -> None:
     assert torch.equal(out[4:], xy[0, 4:])  # from the first point at x >= R on: unchanged (a U-turn may follow)
     straight = torch.stack([torch.arange(6.0), torch.zeros(6)], dim=-1)[None]
     assert torch.equal(kinematic_path(straight, r), straight)  # a feasible path is left as it is
+    # the same path seen from another frame (a route frame: the car at (3, -2), heading 30 degrees) projects to the
+    # same points in that frame: the projection is taken from point 0's pose, not the frame's origin
+    th = math.radians(30.0)
+    rot = torch.tensor([[math.cos(th), -math.sin(th)], [math.sin(th), math.cos(th)]])
+    moved = xy @ rot.T + torch.tensor([3.0, -2.0])
+    got = kinematic_path(moved, r, torch.tensor([[math.cos(th), math.sin(th)]]))[0]
+    assert torch.allclose(got, out @ rot.T + torch.tensor([3.0, -2.0]), atol=1e-5)
 
 
 def test_phnn_places_frames_on_the_kinematic_path_when_configured() -> None:
