@@ -86,7 +86,8 @@ def _expected(name: str) -> Any:
     from nuplan_pidimt.refine.config import ComfortConfig, ProposalConfig, RefineConfig, ScoringConfig
 
     if name == "pidimt":  # the network's plan, collision constraint and speed smoothing on, temperature 0, PHNN rest
-        return PiDiMTPlannerConfig(phnn_rest_steps=20, phnn_rest_max_travel_m=10.0)
+        return PiDiMTPlannerConfig(phnn_rest_steps=20, phnn_rest_max_travel_m=10.0, phnn_path_min_turn_radius_m=5.0,
+                                   phnn_plan_brake_max_travel_m=10.0)
     if name == "pidimt_refine":
         refine = RefineConfig(mode="refine", tie_preference="rules", tie_tolerance=0.02,
                               agent_forecast="lane_following",
