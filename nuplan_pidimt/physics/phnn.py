@@ -401,17 +401,18 @@ class PortHamiltonianGuidance(nn.Module):
         return q_out, p_out
 
     # ------------------------------------------------------------------ 4. re-injection
-    def reinject(self, plan: Tensor, q: Tensor) -> Tensor:
+    def reinject(self, plan: Tensor, q: Tensor, path: Optional[Tensor] = None) -> Tensor:
         """Place the refined arc lengths ``q`` [B, S + 1] on the plan path.
 
         :param plan: [B, 1 + T, 4] physical ego plan (x, y, cos, sin), frame 0 = current.
+        :param path: [B, 1 + T, 2] :meth:`placement_path` of ``plan`` when the caller has it (None: computed here).
         :returns: [B, 1 + T, 4]: frames 1..S at arc lengths q[:, 1:], later frames shifted along the path by
             q_S - c_S (``shift``), translated by the position offset at S (``translate``) or unchanged
             (``keep``); frame 0 unchanged.
         """
         s_steps = q.shape[1] - 1  # S, or the rest segment's length
         xy, cs = plan[..., 0:2], plan[..., 2:4]
-        path = self.placement_path(plan)  # where the refined frames are placed
+        path = self.placement_path(plan) if path is None else path  # where the refined frames are placed
         c, _ = path_arclength(path)  # [B, 1 + T]
         if self.remainder == "shift":
             offset = q[:, -1:] - c[:, s_steps:s_steps + 1]  # [B, 1]
@@ -452,14 +453,15 @@ class PortHamiltonianGuidance(nn.Module):
         q0 = torch.zeros_like(v0)  # arc length of the current position
         p0 = self.mass_kg * v0  # p = m v
         travel = (plan[:, 1:, 0:2] - plan[:, :1, 0:2]).norm(dim=-1).amax(dim=1)  # [B] farthest plan frame [m]
+        path = self.placement_path(plan)  # [B, 1 + T, 2] once for the brake and both re-injections
         accel = est  # [B] the acceleration of the port force
         if self.plan_brake_max_travel_m is not None:  # a stop plan: no faster than the backbone brakes (set_plan_brake)
-            a_plan = plan_accel(self.placement_path(plan), v0, self.num_steps, self.dt_s)
+            a_plan = plan_accel(path, v0, self.num_steps, self.dt_s)
             a_plan = a_plan.clamp(-self.plan_brake_max_decel_mps2, self.max_accel_mps2)
             stop_plan = travel < self.plan_brake_max_travel_m
             accel = torch.where(stop_plan, torch.minimum(est, a_plan.to(est.dtype)), est)
         q, p = self.integrate(q0, p0, self.mass_kg * accel)  # Q_nc = m a (F = m a)
-        trajectory = self.reinject(plan, q.to(plan.dtype))
+        trajectory = self.reinject(plan, q.to(plan.dtype), path)
         if self.rest_steps is not None:  # from rest: the longer segment (set_rest_steps)
             at_rest = v0.abs() < self.rest_speed_mps  # [B]
             if self.rest_max_travel_m is not None:  # ... and a plan that stays near (a plan that drives off starts)
@@ -467,7 +469,7 @@ class PortHamiltonianGuidance(nn.Module):
             if bool(at_rest.any()):
                 ones = torch.ones(self.rest_steps, device=q0.device, dtype=self.q_mask.dtype)
                 q_rest, _ = self.integrate(q0, p0, self.mass_kg * accel, ones, ones)
-                rested = self.reinject(plan, q_rest.to(plan.dtype))
+                rested = self.reinject(plan, q_rest.to(plan.dtype), path)
                 trajectory = torch.where(at_rest[:, None, None], rested, trajectory)
         return PHNNOutput(trajectory=trajectory, a_est=est, a_wavg=a_w, q=q, p=p)
 
